@@ -122,6 +122,12 @@ def preprocess_pointcloud(
         xyz, rgb = jnp.pad(xyz, pad), jnp.pad(rgb, pad)
         mask = jnp.pad(mask, pad[:-1])
     keep = mask & crop_mask(xyz, xyz_min, xyz_max) if crop else mask
+    if xyz.shape[-2] == num_points:
+        # Already at most N points (e.g. the Jetson node's output): nothing to downsample. Point order does
+        # not matter to the max-pooled PointNet, so dropped points simply become pads in place.
+        v = keep[..., None]
+        xyz_n = jnp.where(v, normalize_xyz(xyz, xyz_min, xyz_max), 0.0)
+        return xyz_n, jnp.where(v, normalize_rgb(rgb), 0.0), keep
     if method == "fps":
         idx, valid = farthest_point_sample(xyz, num_points, keep)
     elif method == "random":
