@@ -136,6 +136,9 @@ class TaskSpec:
     pad_pcd_if_less: bool = True
     gripper_close_stroke: float = 0.5
     horizon_steps: int = 2400
+    # State-based tasks (wipe_table) observe a goal instead of a point cloud; its min-max range.
+    goal_low: tuple[float, ...] | None = None
+    goal_high: tuple[float, ...] | None = None
 
     @property
     def pcd_xyz_min(self) -> np.ndarray:

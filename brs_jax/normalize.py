@@ -130,8 +130,6 @@ class NormStats:
         task: layout.TaskSpec,
         *,
         deploy: bool = False,
-        goal_low: tuple[float, ...] | None = None,
-        goal_high: tuple[float, ...] | None = None,
         source: str = "",
     ) -> NormStats:
         """The released code's normalisation for ``task``. ``deploy=True`` uses the rollout scripts'
@@ -155,8 +153,8 @@ class NormStats:
             "qpos/left_gripper": grip, "qpos/right_arm": arm, "qpos/right_gripper": grip,
         }  # fmt: skip
         goal = None
-        if goal_low is not None and goal_high is not None:
-            goal = FieldNorm("minmax", len(goal_low), tuple(goal_low), tuple(goal_high))
+        if task.goal_low is not None and task.goal_high is not None:
+            goal = FieldNorm("minmax", len(task.goal_low), tuple(task.goal_low), tuple(task.goal_high))
         return cls(
             action=action,
             prop=prop,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,7 +89,9 @@ def test_bad_shapes_name_the_key():
 
 
 def test_json_round_trip_and_validation(tmp_path):
-    stats = NormStats.reference(TASK, goal_low=(0, -1, 0), goal_high=(1, 1, 1), source="unit")
+    task = dataclasses.replace(TASK, goal_low=(0.0, -1.0, 0.0), goal_high=(1.0, 1.0, 1.0))
+    stats = NormStats.reference(task, source="unit")
+    np.testing.assert_allclose(stats.normalize_goal(np.array([0.5, 0.0, 1.0])), [0.0, 0.0, 1.0])
     path = tmp_path / "norm.json"
     stats.save(str(path))
     back = NormStats.load(str(path))
