@@ -1,0 +1,164 @@
+"""The hardware process: bus cycle time and the teleop loop's rate on the emulated JoyLo + the simulated R1.
+
+Prints one JSON line:
+  sync_cycle_ms   median of one bus cycle as the teleop loop does it: a sync read of Present Velocity +
+                  Present Position of all 16 XL330 (one read of 8 bytes each) + a sync write of 16 goal
+                  currents, on the protocol-2.0 emulator behind a pty at 3 Mbit/s (p90 and the read/write
+                  parts alongside; replies later than the packet timeout are counted in bus_errors)
+  loop_hz         iterations per second of the teleop control loop (target 100 Hz) over ``--seconds``: JoyLo
+                  in bilateral mode on the emulated bus, Joy-Con reports at 66 Hz, the simulated R1
+                  (wipe_table, native MuJoCo) ticking in real time in its own thread, recording at 10 Hz
+  loop_work_ms    median time an iteration works (the rest of the 10 ms it sleeps), robot_tick_hz the R1
+                  interface's own tick rate, overruns the iterations that missed their deadline by a period
+
+The emulator runs in its own process (``python -m tests.hw.servo_emulator``), like a real bus that does not
+share this process's GIL. Self-contained; run under ``flock /tmp/brs_cpu.lock`` on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)  # the emulator and the HID fakes live under tests/hw
+
+from brs_jax.hw import dynamixel as dxl  # noqa: E402
+from brs_jax.hw.joycon import AxisCalibration, JoyConDevice, StickCalibration  # noqa: E402
+from brs_jax.hw.joylo import JoyLoArms  # noqa: E402
+from brs_jax.hw.recorder import Recorder  # noqa: E402
+from brs_jax.hw.robot import R1Interface, SafetyConfig  # noqa: E402
+from brs_jax.hw.teleop import JoyLoJoyCons, Teleop  # noqa: E402
+from tests.hw.hid_reports import FakeJoyConHID, report_0x30  # noqa: E402
+
+
+def start_emulator() -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.hw.servo_emulator"], cwd=ROOT, stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    return proc, proc.stdout.readline().strip()
+
+
+def bench_sync_cycle(port: str, cycles: int, warmup: int, latency_ms: float) -> dict[str, float]:
+    bus = dxl.DynamixelBus(port, latency_ms=latency_ms).open()
+    ids = list(range(16))
+    reads, writes, totals = [], [], []
+    errors = 0
+    try:
+        for i in range(warmup + cycles):
+            t0 = time.perf_counter()
+            try:
+                bus.read_state(ids)
+            except dxl.BusError:  # a reply later than the timeout: counted, not timed
+                errors += 1
+                continue
+            t1 = time.perf_counter()
+            bus.sync_write(dxl.GOAL_CURRENT, ids, [0] * 16)
+            t2 = time.perf_counter()
+            if i >= warmup:
+                reads.append(t1 - t0)
+                writes.append(t2 - t1)
+                totals.append(t2 - t0)
+    finally:
+        bus.close()
+    ms = lambda xs: 1e3 * statistics.median(xs)  # noqa: E731
+    return {
+        "sync_cycle_ms": round(ms(totals), 3),
+        "sync_cycle_p90_ms": round(1e3 * float(np.percentile(totals, 90)), 3),
+        "sync_read_ms": round(ms(reads), 3),
+        "sync_write_ms": round(ms(writes), 3),
+        "sync_read_timeout_ms": round(bus.sync_read_timeout_ms(16, 8), 3),
+        "bus_latency_ms": latency_ms,
+        "bus_errors": errors,
+    }
+
+
+def bench_loop(port: str, seconds: float, warmup_s: float, latency_ms: float) -> dict[str, float]:
+    from brs_jax.hw.sim_backend import SimR1Backend
+
+    axis = AxisCalibration((1950, 2050), (600, 3500))
+    sticks = StickCalibration({s: {"horizontal": axis, "vertical": axis} for s in ("left", "right")})
+    bus = dxl.DynamixelBus(port, latency_ms=latency_ms).open()
+    joylo = JoyLoArms(bus)
+    joylo.connect("bilateral")
+    joylo.calibrate()
+    hids = {s: FakeJoyConHID() for s in ("left", "right")}
+    station = JoyLoJoyCons(joylo, {s: JoyConDevice(s, hids[s]).open() for s in hids}, sticks)
+    stop = threading.Event()
+
+    def joycons() -> None:  # the controllers' ~66 Hz report stream; A at the start: recording on
+        k = 0
+        while not stop.is_set():
+            k += 1
+            for s, h in hids.items():
+                h.push(report_0x30(timer=k, buttons=["a"] if (s == "right" and k == 5) else []))
+            time.sleep(0.015)
+
+    robot = R1Interface(SimR1Backend("wipe_table"), SafetyConfig(home_speed=4.0, torso_speed=2.0)).start()
+    feeder = threading.Thread(target=joycons, daemon=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        recorder = Recorder(tmp)
+        teleop = Teleop(robot, station, recorder)
+        try:
+            robot.wait_homed(60)
+            teleop.begin()
+            feeder.start()
+            teleop.run(duration=warmup_s)
+            n0, t0 = teleop.iterations, time.perf_counter()
+            teleop.run(duration=seconds)
+            hz = (teleop.iterations - n0) / (time.perf_counter() - t0)
+            result = {
+                "loop_hz": round(hz, 2),
+                "loop_target_hz": teleop.cfg.hz,
+                "loop_work_ms": round(teleop.loop.work_ms(), 3),
+                "loop_overruns": teleop.loop.overruns,
+                "robot_tick_hz": round(robot.tick_hz, 2),
+                "recorded_samples": recorder.length,
+                "teleop_mode": teleop.mode,
+                "joylo_faults": teleop.faults,
+            }
+        finally:
+            stop.set()
+            robot.close()
+            station.close()
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cycles", type=int, default=1000, help="timed bus cycles (after --warmup)")
+    p.add_argument("--warmup", type=int, default=100, help="untimed bus cycles first")
+    p.add_argument("--seconds", type=float, default=5.0, help="timed seconds of the teleop loop")
+    p.add_argument("--loop-warmup", type=float, default=1.0, help="untimed seconds of the loop first")
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        default=10.0,
+        help="latency timer assumed for packet timeouts (the real U2D2: 1 ms; the Python emulator "
+        "may answer later than that on a loaded machine)",
+    )
+    args = p.parse_args()
+    proc, port = start_emulator()
+    try:
+        out = bench_sync_cycle(port, args.cycles, args.warmup, args.latency_ms)
+        out.update(bench_loop(port, args.seconds, args.loop_warmup, args.latency_ms))
+    finally:
+        proc.stdin.close()
+        proc.wait(10)
+    out.update({"machine": platform.machine(), "cpus": os.cpu_count(), "load_avg_1m": os.getloadavg()[0]})
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+"""The real R1 over rosbridge: the Galaxea ROS1 topics of ``hardware_spec.md`` c, no ROS on the workstation.
+
+Each tick publishes the two arm and the torso targets (``sensor_msgs/JointState``, positions only), the
+chassis velocity (``geometry_msgs/Twist``) and both gripper strokes (``std_msgs/Float32``, latched) at the
+interface's 100 Hz. Feedback (HDAS joint states, grippers, T265 odometry, optionally the fused point cloud)
+updates the state the getters read. The link state is :attr:`connected`; :class:`R1Interface` stops the base
+when it drops, and the client reconnects and re-advertises by itself.
+
+The arm feedback keeps the full message arrays (the original sliced ``[data.velocity][:6]``, a list of one,
+``hardware_spec.md`` §11.4); the interface cuts positions to 6/4 where it needs to.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from brs_jax.data.lowdim import odom_to_base_velocity
+from brs_jax.hw import ros_msgs as msgs
+from brs_jax.hw.robot import ARM_SIDES, Command, GripperState, JointGroupState, OdomState, RobotState
+from brs_jax.hw.rosbridge import Callback, RosbridgeClient
+
+
+class RosR1Backend:
+    """Backend for :class:`~brs_jax.hw.robot.R1Interface` on a rosbridge websocket (``ws://host:9090``)."""
+
+    def __init__(self, client: RosbridgeClient, *, pointcloud: bool = True, clock: Any = time.time) -> None:
+        self.client = client
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._joints: dict[str, JointGroupState] = {}
+        self._grippers: dict[str, GripperState] = {}
+        self._odom: OdomState | None = None
+        self._pcd: dict[str, Any] | None = None
+        self._seq = 0
+        for side in ARM_SIDES:
+            client.advertise(msgs.ARM_TARGET[side], msgs.JOINT_STATE, queue_size=10)
+            client.advertise(msgs.GRIPPER_TARGET[side], msgs.FLOAT32, latch=True, queue_size=1)
+        client.advertise(msgs.TORSO_TARGET, msgs.JOINT_STATE, queue_size=10)
+        client.advertise(msgs.CHASSIS_TARGET, msgs.TWIST, queue_size=10)
+        for side in ARM_SIDES:
+            client.subscribe(msgs.ARM_FEEDBACK[side], msgs.JOINT_STATE, self._on_joints(f"{side}_arm"))
+            client.subscribe(msgs.GRIPPER_FEEDBACK[side], msgs.JOINT_STATE, self._on_gripper(side))
+        client.subscribe(msgs.TORSO_FEEDBACK, msgs.JOINT_STATE, self._on_joints("torso"))
+        client.subscribe(msgs.ODOMETRY, msgs.ODOMETRY_TYPE, self._on_odom)
+        if pointcloud:
+            client.subscribe(msgs.FUSED_POINTCLOUD, msgs.POINTCLOUD2, self._on_pcd)
+
+    @classmethod
+    def connect(cls, url: str, *, timeout_s: float = 5.0, pointcloud: bool = True) -> RosR1Backend:
+        client = RosbridgeClient(url)
+        backend = cls(client, pointcloud=pointcloud)
+        client.start()
+        if not client.wait_connected(timeout_s):
+            client.close()
+            raise ConnectionError(
+                f"no rosbridge at {url} within {timeout_s} s ({client.last_error}); on the robot run "
+                "roslaunch rosbridge_server rosbridge_websocket.launch (docs/hardware.md)"
+            )
+        return backend
+
+    # --- callbacks -----------------------------------------------------------------------------------
+    def _on_joints(self, group: str) -> Callback:
+        def cb(m: Mapping[str, Any]) -> None:
+            d = msgs.decode_joint_state(m, f"{group} feedback")
+            state = JointGroupState(d["position"], d["velocity"], d["effort"], d["seq"], d["stamp"])
+            with self._lock:
+                self._joints[group] = state
+
+        return cb
+
+    def _on_gripper(self, side: str) -> Callback:
+        def cb(m: Mapping[str, Any]) -> None:
+            d = msgs.decode_joint_state(m, f"{side} gripper feedback")
+            first = lambda a: float(a[0]) if len(a) else 0.0  # noqa: E731
+            state = GripperState(
+                first(d["position"]), first(d["velocity"]), first(d["effort"]), d["seq"], d["stamp"]
+            )
+            with self._lock:
+                self._grippers[side] = state
+
+        return cb
+
+    def _on_odom(self, m: Mapping[str, Any]) -> None:
+        d = msgs.decode_odometry(m)
+        with self._lock:
+            self._odom = OdomState(
+                d["position"], d["orientation"], d["linear_velocity"], d["angular_velocity"], d["stamp"]
+            )
+
+    def _on_pcd(self, m: Mapping[str, Any]) -> None:
+        d = msgs.decode_pointcloud2(m)
+        with self._lock:
+            self._pcd = d
+
+    # --- Backend -------------------------------------------------------------------------------------
+    def send(self, command: Command) -> None:
+        t = self._clock()
+        self._seq += 1
+        c = self.client
+        for side in ARM_SIDES:
+            c.publish(msgs.ARM_TARGET[side], msgs.joint_state(command.joints[f"{side}_arm"], t, self._seq))
+        c.publish(msgs.TORSO_TARGET, msgs.joint_state(command.joints["torso"], t, self._seq))
+        c.publish(msgs.CHASSIS_TARGET, msgs.twist(*command.base))
+        for side in ARM_SIDES:
+            c.publish(msgs.GRIPPER_TARGET[side], msgs.float32(command.gripper_strokes[side]))
+
+    def state(self) -> RobotState | None:
+        with self._lock:
+            if len(self._joints) < 3 or len(self._grippers) < 2 or self._odom is None:
+                return None
+            odom = self._odom
+            base_velocity = odom_to_base_velocity(odom.linear_velocity, odom.angular_velocity)
+            return RobotState(dict(self._joints), dict(self._grippers), odom, np.asarray(base_velocity),
+                              self._pcd, self._clock())  # fmt: skip
+
+    @property
+    def connected(self) -> bool:
+        return self.client.connected
+
+    def close(self) -> None:
+        self.client.close()

@@ -1,0 +1,171 @@
+"""The R1 interface's safety layer (homing, rate limits, joint limits, base ramp, watchdog, link loss) on a
+kinematic test robot that follows its commands exactly, ticked by hand with a fake clock."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from brs_jax import layout
+from brs_jax.hw.robot import (
+    NEUTRAL,
+    Command,
+    R1Interface,
+    SafetyConfig,
+    base_filter,
+    gripper_stroke,
+    rate_limit,
+)
+from tests.hw.kinematic_robot import START, Clock, KinematicRobot
+
+
+def make() -> tuple[R1Interface, KinematicRobot, Clock]:
+    robot, clock = KinematicRobot(START), Clock()
+    r1 = R1Interface(robot, SafetyConfig(), clock=clock).start(thread=False)
+    return r1, robot, clock
+
+
+def run(r1: R1Interface, clock: Clock, n: int, control: dict | None = None) -> list[Command]:
+    out = []
+    for _ in range(n):
+        if control is not None:
+            r1.control(**control)
+        clock.t += r1.dt
+        out.append(r1.tick())
+    return out
+
+
+def home(r1: R1Interface, clock: Clock) -> int:
+    n = 0
+    while not r1.homed:
+        run(r1, clock, 1)
+        n += 1
+        assert n < 10_000
+    return n
+
+
+def test_rate_limit_bounds_speed_and_lands_on_the_goal():
+    pos, vel, dt = np.zeros(2), np.zeros(2), 0.01
+    goal = np.array([1.0, -0.2])
+    traj = []
+    for _ in range(300):
+        pos, vel = rate_limit(pos, vel, goal, speed=2.0, accel=10.0, dt=dt)
+        traj.append(pos.copy())
+    traj = np.array(traj)
+    steps = np.diff(np.vstack([np.zeros(2), traj]), axis=0)
+    assert np.all(np.abs(steps) <= 2.0 * dt + 1e-12)
+    accel = np.abs(np.diff(steps, axis=0)) / dt / dt
+    # |a| ≤ 10 rad/s² except on the arrival tick (landing exactly on the goal), where it stays ≤ 2×.
+    for j in range(2):
+        arrival = np.flatnonzero(steps[:, j])[-1] - 1
+        assert np.all(np.delete(accel[:, j], arrival) <= 10.0 + 1e-6)
+        assert accel[arrival, j] <= 20.0 + 1e-6
+    assert np.all(traj[:, 0] <= 1.0) and np.all(traj[:, 1] >= -0.2)  # no overshoot
+    np.testing.assert_array_equal(traj[-1], goal)
+    # 1 rad at 2 rad/s with 10 rad/s² ramps: 0.5 s + 0.2 s.
+    arrival = np.argmax(traj[:, 0] == 1.0) * dt
+    assert 0.65 <= arrival <= 0.75
+
+
+def test_gripper_command_maps_to_stroke():
+    cfg = SafetyConfig()
+    assert gripper_stroke(1.0, cfg) == 1.0 and gripper_stroke(0.0, cfg) == 90.0
+    assert gripper_stroke(0.1, cfg) == pytest.approx(81.1)  # the original's toggle value
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        gripper_stroke(1.2, cfg)
+
+
+def test_base_deadband_and_clip():
+    out = base_filter(np.array([0.005, -0.9, 0.04]), SafetyConfig())
+    np.testing.assert_allclose(out, [0.0, -0.3, 0.0])
+
+
+def test_homing_moves_slowly_to_neutral_and_ignores_commands():
+    r1, robot, clock = make()
+    bad = {"arm_cmd": {"left": np.zeros(6)}, "base_cmd": [0.3, 0, 0]}
+    cmds = run(r1, clock, 20, bad)
+    assert all(np.all(c.base == 0) for c in cmds)
+    n = home(r1, clock)
+    seq = np.array([c.joints["left_arm"] for c in robot.sent])
+    assert np.max(np.abs(np.diff(seq, axis=0))) <= 0.3 * r1.dt + 1e-12  # home_speed
+    for g in ("left_arm", "right_arm", "torso"):
+        np.testing.assert_allclose(robot.q[g], NEUTRAL[g], atol=1e-3)
+    longest = max(np.max(np.abs(NEUTRAL[g] - START[g])) for g in START)
+    assert (n + 20) * r1.dt >= longest / 0.3  # it really was slow
+
+
+def test_tracking_is_rate_limited_and_clipped_to_joint_limits():
+    r1, _robot, clock = make()
+    home(r1, clock)
+    wish = NEUTRAL["left_arm"].copy()
+    wish[0] = 3.5  # beyond the 2.8798 limit
+    action = r1.control(arm_cmd={"left": wish})
+    assert action["left_arm"][0] == layout.ARM_HIGH[0] and r1.clipped_commands == 1
+    seq = np.array([c.joints["left_arm"][0] for c in run(r1, clock, 200, {"arm_cmd": {"left": wish}})])
+    assert np.max(np.diff(seq)) <= 2.0 * r1.dt + 1e-12
+    assert seq[-1] == layout.ARM_HIGH[0] and np.all(seq <= layout.ARM_HIGH[0])
+
+
+def test_base_ramps_and_watchdog_stops_it_until_rearmed():
+    r1, _robot, clock = make()
+    home(r1, clock)
+    fwd = {"base_cmd": [0.3, 0.0, 0.0]}
+    vx = [c.base[0] for c in run(r1, clock, 30, fwd)]
+    assert vx[0] == pytest.approx(2.5 * r1.dt) and vx[-1] == pytest.approx(0.3)  # 2.5 m/s² ramp
+    # Commands stop: within the watchdog time the base is stopped at once.
+    cmds = run(r1, clock, 30)
+    stopped = [i for i, c in enumerate(cmds) if c.base[0] == 0.0]
+    assert stopped and stopped[0] * r1.dt <= 0.25 + r1.dt and r1.watchdog_trips == 1
+    assert cmds[stopped[0] - 1].base[0] == pytest.approx(0.3)  # no ramp down: immediate stop
+    # A stick still held does not restart it; a zero command re-arms.
+    assert all(c.base[0] == 0 for c in run(r1, clock, 10, fwd))
+    run(r1, clock, 1, {"base_cmd": [0.0, 0.0, 0.0]})
+    assert run(r1, clock, 1, fwd)[0].base[0] > 0
+
+
+def test_link_loss_stops_the_base():
+    r1, robot, clock = make()
+    home(r1, clock)
+    run(r1, clock, 30, {"base_cmd": [0.0, 0.3, 0.0]})
+    robot.connected = False
+    assert run(r1, clock, 1, {"base_cmd": [0.0, 0.3, 0.0]})[0].base[1] == 0.0
+    assert r1.link_losses == 1
+
+
+def test_commands_are_validated():
+    r1, _, _ = make()
+    with pytest.raises(ValueError, match=r"arm_cmd\['left'\] must have 6"):
+        r1.control(arm_cmd={"left": np.zeros(5)})
+    with pytest.raises(ValueError, match="torso_cmd has non-finite"):
+        r1.control(torso_cmd=[0, 0, np.nan, 0])
+    with pytest.raises(ValueError, match="gripper"):
+        r1.control(gripper_cmd={"left": -0.1})
+
+
+def test_recorded_action_is_the_command_not_an_interpolation_step():
+    r1, _robot, clock = make()
+    home(r1, clock)
+    wish = NEUTRAL["right_arm"] + np.array([0.5, -0.5, 0.5, 0.5, 0.5, 0.5])
+    action = r1.control(arm_cmd={"right": wish}, gripper_cmd={"left": 1.0}, base_cmd=[0.2, 0, 0])
+    np.testing.assert_allclose(action["right_arm"], wish)
+    assert action["left_gripper"] == 1.0 and action["right_gripper"] == 90.0
+    np.testing.assert_allclose(action["mobile_base"], [0.2, 0, 0])
+    assert not np.allclose(run(r1, clock, 1)[0].joints["right_arm"], wish)  # the robot is still on its way
+
+
+def test_background_ticking_and_close():
+    robot = KinematicRobot(START)
+    r1 = R1Interface(robot).start()
+    try:
+        deadline = time.monotonic() + 10
+        while len(robot.sent) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(robot.sent) >= 20 and r1.tick_error is None
+    finally:
+        r1.close()
+    assert robot.closed and np.all(robot.sent[-1].base == 0)
+    n = len(robot.sent)
+    time.sleep(0.05)
+    assert len(robot.sent) == n  # no tick after close

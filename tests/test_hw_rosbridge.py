@@ -1,0 +1,190 @@
+"""The real-R1 backend over rosbridge, against a local stand-in speaking the rosbridge JSON protocol on a
+loopback websocket: topics, types, rates, state getters, and a dropped connection."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from brs_jax import layout
+from brs_jax.hw import ros_msgs as msgs
+from brs_jax.hw.robot import NEUTRAL, R1Interface
+from brs_jax.hw.ros_backend import RosR1Backend
+from brs_jax.hw.rosbridge import RosbridgeClient, wait_until
+from tests.hw.rosbridge_standin import RosbridgeStandIn, joint_feedback, odometry, pointcloud2
+
+LIVENESS_S = 10.0  # generous: only for "eventually"; behaviour is asserted exactly
+
+
+def test_pointcloud2_decoding_unpacks_rgb_and_drops_nans(rng):
+    xyz = rng.normal(size=(50, 3)).astype(np.float32)
+    xyz[7] = np.nan
+    rgb = rng.integers(0, 256, (50, 3)).astype(np.uint8)
+    d = msgs.decode_pointcloud2(pointcloud2(xyz, rgb, 12.5))
+    keep = np.arange(50) != 7
+    np.testing.assert_array_equal(d["xyz"], xyz[keep])
+    np.testing.assert_array_equal(d["rgb"], rgb[keep])
+    assert d["stamp"] == 12.5
+
+
+def test_decoders_name_the_missing_field():
+    with pytest.raises(msgs.MessageError, match="'position'"):
+        msgs.decode_joint_state({"header": {}}, "left_arm feedback")
+    assert msgs.stamp(3.25) == {"secs": 3, "nsecs": 250_000_000}
+
+
+def publish_robot_state(standin: RosbridgeStandIn, seq: int = 1, arm_extra: int = 2) -> None:
+    """What HDAS, the T265 and the fusion node publish (arm messages longer than 6, as on the robot)."""
+    t = 1000.0 + seq
+    for side in ("left", "right"):
+        q = list(NEUTRAL[f"{side}_arm"]) + [0.0] * arm_extra
+        standin.publish(msgs.ARM_FEEDBACK[side], joint_feedback(q, [0.1] * len(q), [0.2] * len(q), t, seq))
+        standin.publish(
+            msgs.GRIPPER_FEEDBACK[side],
+            joint_feedback([42.0 if side == "left" else 7.0], [0.5], [1.5], t, seq),
+        )
+    standin.publish(msgs.TORSO_FEEDBACK, joint_feedback([0, 0, 0, 0], [0] * 4, [0] * 4, t, seq))
+    # T265 at the rear, yawed 180°: moving the base forward reads as −x in the sensor frame.
+    standin.publish(msgs.ODOMETRY, odometry([1, 2, 0], [0, 0, 0, 1], [-0.2, 0.1, 0.0], [0, 0, 0.3], t))
+    xyz = np.array([[0.5, 0.0, 0.8], [1.0, -0.2, 0.3]], np.float32)
+    standin.publish(msgs.FUSED_POINTCLOUD, pointcloud2(xyz, np.array([[255, 0, 0], [0, 128, 255]]), t))
+
+
+@pytest.fixture
+def rig():
+    standin = RosbridgeStandIn().start()
+    backend = RosR1Backend.connect(standin.url, timeout_s=LIVENESS_S)
+    assert wait_until(lambda: len(standin.subs) == 7, LIVENESS_S)
+    publish_robot_state(standin)
+    r1 = R1Interface(backend)
+    try:
+        yield standin, backend, r1
+    finally:
+        r1.close()
+        standin.stop()
+
+
+def test_commands_arrive_on_the_spec_topics_with_their_types_and_rate(rig):
+    standin, backend, r1 = rig
+    r1.start(state_timeout_s=LIVENESS_S)
+    assert standin.adverts[msgs.ARM_TARGET["left"]]["type"] == "sensor_msgs/JointState"
+    assert standin.adverts[msgs.ARM_TARGET["right"]]["type"] == "sensor_msgs/JointState"
+    assert standin.adverts[msgs.TORSO_TARGET]["type"] == "sensor_msgs/JointState"
+    assert standin.adverts[msgs.CHASSIS_TARGET]["type"] == "geometry_msgs/Twist"
+    for side in ("left", "right"):
+        g = standin.adverts[msgs.GRIPPER_TARGET[side]]
+        assert g["type"] == "std_msgs/Float32" and g["latch"] is True and g["queue_size"] == 1
+    assert standin.subs == {
+        "/hdas/feedback_arm_left": "sensor_msgs/JointState", "/hdas/feedback_arm_right": "sensor_msgs/JointState",
+        "/hdas/feedback_torso": "sensor_msgs/JointState", "/hdas/feedback_gripper_left": "sensor_msgs/JointState",
+        "/hdas/feedback_gripper_right": "sensor_msgs/JointState", "/camera/odom/sample": "nav_msgs/Odometry",
+        "/r1_jetson/fused_pcd": "sensor_msgs/PointCloud2",
+    }  # fmt: skip
+    assert r1.wait_homed(LIVENESS_S)  # the robot is already at neutral
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.0:
+        r1.control(arm_cmd={"left": NEUTRAL["left_arm"]}, base_cmd=[0.0, 0.0, 0.0])
+        time.sleep(0.02)
+    window = standin.messages(msgs.ARM_TARGET["left"], since=t0 + 0.2)
+    times = np.array([t for t, _ in window])
+    rate = (len(times) - 1) / (times[-1] - times[0])
+    assert 40.0 < rate <= 102.0, rate  # 100 Hz target, never faster; slower only under heavy load
+    for topic in (
+        msgs.ARM_TARGET["right"],
+        msgs.TORSO_TARGET,
+        msgs.CHASSIS_TARGET,
+        msgs.GRIPPER_TARGET["left"],
+    ):
+        n = len(standin.messages(topic, since=t0 + 0.2))
+        assert abs(n - len(window)) <= 3, topic  # every topic on every tick
+    _, last = window[-1]
+    np.testing.assert_allclose(last["position"], NEUTRAL["left_arm"])
+    assert len(last["position"]) == 6 and last["header"]["seq"] > 0
+    assert standin.errors == []  # every message matched its advertised type's schema
+    assert backend.client.status_messages == []  # and the bridge never complained
+
+
+def test_state_messages_update_the_getters(rig):
+    standin, _backend, r1 = rig
+    r1.start(state_timeout_s=LIVENESS_S)
+    q = r1.last_joint_position
+    np.testing.assert_allclose(q["left_arm"], NEUTRAL["left_arm"])
+    assert q["left_arm"].shape == (6,) and q["torso"].shape == (4,)
+    s = r1.state()
+    assert s.joints["right_arm"].velocity.shape == (8,)  # full message kept (the original's [:6] bug)
+    assert s.joints["left_arm"].seq == 1 and s.joints["left_arm"].stamp == 1001.0
+    g = r1.last_gripper_state
+    assert (g["left"].position, g["left"].velocity, g["left"].effort, g["right"].position) == (
+        42.0,
+        0.5,
+        1.5,
+        7.0,
+    )
+    np.testing.assert_allclose(r1.curr_base_velocity, [0.2, -0.1, 0.3])  # rotated into the base frame
+    pcd = r1.last_pointcloud
+    np.testing.assert_array_equal(pcd["rgb"], [[255, 0, 0], [0, 128, 255]])
+    obs = r1.raw_obs()
+    assert obs["qpos/left_gripper"] == 42.0 and obs[layout.POINTCLOUD_XYZ].shape == (2, 3)
+    # New messages replace the old ones.
+    new_q = np.array([0.1, 0.2, -0.3, 0.4, 0.5, 0.6])
+    standin.publish(msgs.ARM_FEEDBACK["left"], joint_feedback(new_q, [0] * 6, [0] * 6, 2000.0, 9))
+    assert wait_until(lambda: r1.state().joints["left_arm"].seq == 9, LIVENESS_S)
+    np.testing.assert_allclose(r1.last_joint_position["left_arm"], new_q)
+
+
+def test_a_malformed_state_message_is_rejected_without_ending_the_link(rig):
+    standin, backend, r1 = rig
+    r1.start(state_timeout_s=LIVENESS_S)
+    standin.publish(msgs.TORSO_FEEDBACK, {"header": {}})  # no 'position'
+    assert wait_until(lambda: backend.client.callback_errors == 1, LIVENESS_S)
+    assert "'position'" in backend.client.last_error and backend.connected
+    standin.publish(msgs.TORSO_FEEDBACK, joint_feedback([0.1, 0, 0, 0], [0] * 4, [0] * 4, 5.0, 42))
+    assert wait_until(lambda: r1.state().joints["torso"].seq == 42, LIVENESS_S)
+
+
+def test_dropped_connection_stops_the_base_and_reconnects(rig):
+    standin, backend, r1 = rig
+    r1.start(state_timeout_s=LIVENESS_S)
+    assert r1.wait_homed(LIVENESS_S)
+    fwd = {"base_cmd": [0.3, 0.0, 0.0]}
+
+    def drive_until(pred, control=fwd):
+        deadline = time.monotonic() + LIVENESS_S
+        while not pred() and time.monotonic() < deadline:
+            r1.control(**control)
+            time.sleep(0.01)
+        return pred()
+
+    chassis = msgs.CHASSIS_TARGET
+
+    def last_vx() -> float | None:
+        got = standin.messages(chassis)
+        return got[-1][1]["linear"]["x"] if got else None
+
+    assert drive_until(lambda: last_vx() == pytest.approx(0.3))
+    standin.drop(refuse_s=0.3)
+    assert drive_until(lambda: not backend.connected)
+    assert drive_until(lambda: backend.connected and standin.connected_clients == 1)
+    assert standin.connections_accepted == 2 and r1.link_losses == 1
+    assert standin.adverts[chassis]["type"] == "geometry_msgs/Twist"
+    reconnected = time.monotonic()
+    # The operator still holds the stick: the base stays stopped until a zero command re-arms it.
+    assert drive_until(lambda: len(standin.messages(chassis, since=reconnected)) >= 20)
+    assert all(m["linear"]["x"] == 0.0 for _, m in standin.messages(chassis, since=reconnected))
+    r1.control(base_cmd=[0.0, 0.0, 0.0])
+    assert drive_until(lambda: (last_vx() or 0.0) > 0.0)
+
+
+def test_client_without_server_keeps_trying_and_counts_dropped_publishes():
+    c = RosbridgeClient("ws://127.0.0.1:9", reconnect_s=0.05).start()  # port 9: nothing listens
+    try:
+        c.advertise("/x", "std_msgs/Float32")
+        assert not c.wait_connected(0.3)
+        assert c.publish("/x", {"data": 1.0}) is False and c.dropped_publishes == 1
+        assert "cannot connect" in c.last_error
+        with pytest.raises(KeyError, match="advertise"):
+            c.publish("/never", {})
+    finally:
+        c.close()
