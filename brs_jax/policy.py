@@ -1,0 +1,355 @@
+"""The one bridge from raw observations (``docs/architecture.md`` §1) to action chunks, used by the inference
+server, the simulated evaluation and the hardware process alike.
+
+Two layers:
+
+* :class:`PolicyCore` — pure, jittable, vmappable functions over ``(params, state, raw_obs, keys)`` with a
+  leading batch axis B: normalise proprioception (``NormStats.normalize_prop``), the point cloud
+  (``pointnet.preprocess_pointcloud`` with the crop box ``norm_stats.pcd_xyz_min/max``) or the goal
+  (``NormStats.normalize_goal``); encode only the newest step; keep the previous T_o − 1 steps' tokens in
+  the :class:`PolicyState`; sample; return the normalised (B, T_a, 21) chunk and its un-normalised parts.
+  No host callbacks, so they run inside ``lax.scan`` over a batch of environments; :meth:`PolicyCore.reset`
+  clears the history of the environments that ended.
+* :class:`Policy` — a host-side wrapper of a :class:`~brs_jax.checkpoint.Bundle` with one episode's history:
+  ``act(raw_obs) -> {part: (T_a, d)}`` and ``reset()``; raw observations are validated first
+  (:func:`brs_jax.protocol.validate_observation`), so bad input fails with the field's name.
+
+Episode start: the reference fills its T_o = 2 history with two consecutive reads 0.1 s apart before the
+first inference (``wbvima_spec.md`` e.1). Here :meth:`Policy.observe` pushes a read without sampling, so
+``observe(o_0); act(o_1)`` is exactly the reference's start. When the first call of an episode is ``act``
+(only one observation exists), the missing earlier steps repeat that first observation's tokens — what two
+reads of a robot standing still give.
+
+Randomness: each batch element has its own key, used as is by the sampler
+(``diffusion.sample_from_tokens``), so a chunk never depends on what else is in the batch, and
+``fold_in(key, POINTCLOUD_KEY_SALT)`` draws the random downsampling (``downsample="random"``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from collections.abc import Mapping
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from brs_jax import diffusion, layout, networks, protocol
+from brs_jax.checkpoint import Bundle, load_bundle
+from brs_jax.networks import ModelConfig, Params
+from brs_jax.normalize import NormStats
+from brs_jax.pointnet import preprocess_pointcloud
+
+POINTCLOUD_KEY_SALT = 0x5043  # fold_in constant of the downsampling key ("PC"); the sampler folds 0, 1, 2
+MAX_POINTS_FACTOR = 4  # default largest accepted cloud: 4 × the model's N points
+
+
+class PolicyState(NamedTuple):
+    """Per-environment history: the tokens (B, T_o − 1, F, E) of the previous steps, oldest first, and the
+    number of observations seen this episode (B,) int32 (0 = fresh: the next step fills the history)."""
+
+    tokens: jax.Array
+    count: jax.Array
+
+
+class ActionChunk(NamedTuple):
+    """The model's normalised chunk (…, T_a, 21) and its raw parts {ACTION_KEYS: (…, T_a, d)} (grippers as
+    the [0, 1] closedness command, see ``NormStats.unnormalize_actions``)."""
+
+    normalized: Any
+    parts: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicyCore:
+    """Pure policy functions for one model and its normalisation. ``jax.jit(core.act)`` etc.
+
+    Raw observations carry a leading batch axis B: proprioception (B, d) (grippers (B,)), the cloud
+    (B, M, 3) xyz float32 / rgb uint8 and an optional (B, M) mask, or the goal (B, G). Clouds with M ≤ N
+    (the model's ``num_points``; already downsampled, e.g. by the robot) are cropped and normalised in
+    place; larger clouds are cropped and downsampled to N (``downsample``).
+    """
+
+    model: ModelConfig
+    norm_stats: NormStats
+    downsample: Literal["fps", "random"] = "fps"
+
+    def __post_init__(self) -> None:
+        if self.downsample not in ("fps", "random"):
+            raise ValueError(f"downsample must be 'fps' or 'random', got {self.downsample!r}")
+        if self.model.obs_modality == "goal":
+            if self.norm_stats.goal is None:
+                raise ValueError("a goal-modality model needs NormStats with a goal normalisation")
+            if self.norm_stats.goal.width != self.model.goal_dim:
+                raise ValueError(
+                    f"NormStats.goal has width {self.norm_stats.goal.width}, the model's goal_dim is "
+                    f"{self.model.goal_dim}"
+                )
+
+    @classmethod
+    def from_bundle(cls, bundle: Bundle, downsample: Literal["fps", "random"] = "fps") -> PolicyCore:
+        return cls(bundle.model_config, bundle.norm_stats, downsample)
+
+    # Equal by value (NormStats compares by identity), so that policies of equal bundles share compiled code.
+    def _identity(self) -> tuple:
+        return (
+            self.model,
+            self.downsample,
+            json.dumps(self.norm_stats.to_dict(), sort_keys=True, default=str),
+        )
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, PolicyCore) and self._identity() == other._identity()
+
+    def __hash__(self) -> int:
+        return hash(self._identity())
+
+    # --- shapes ---------------------------------------------------------------------------------------
+    @property
+    def history_len(self) -> int:
+        return self.model.obs_window - 1
+
+    def obs_spec(self, max_points: int | None = None) -> protocol.ObsSpec:
+        """The raw-observation contract of this model (clouds of at most ``max_points`` points)."""
+        n = self.model.num_points
+        return protocol.ObsSpec(
+            self.model.obs_modality,
+            max_points=n * MAX_POINTS_FACTOR if max_points is None else max_points,
+            goal_dim=self.model.goal_dim,
+        )
+
+    def point_buckets(self, max_points: int) -> tuple[int, ...]:
+        """The cloud sizes to compile for clouds of up to ``max_points`` ((0,) for a goal model)."""
+        if self.model.obs_modality == "goal":
+            return (0,)
+        return point_buckets(self.model.num_points, max_points)
+
+    def init_state(self, batch_size: int) -> PolicyState:
+        cfg = self.model
+        shape = (batch_size, self.history_len, cfg.tokens_per_step, cfg.embed_dim)
+        return PolicyState(jnp.zeros(shape, jnp.float32), jnp.zeros((batch_size,), jnp.int32))
+
+    def reset(self, state: PolicyState, where: jax.Array | None = None) -> PolicyState:
+        """Clear the history of the elements where ``where`` (B,) is True (all when None)."""
+        if where is None:
+            return jax.tree.map(jnp.zeros_like, state)
+        w = jnp.asarray(where, bool)
+        return PolicyState(
+            jnp.where(w[:, None, None, None], 0.0, state.tokens).astype(state.tokens.dtype),
+            jnp.where(w, 0, state.count).astype(state.count.dtype),
+        )
+
+    # --- normalisation --------------------------------------------------------------------------------
+    def normalize(self, raw: Mapping[str, jax.Array], keys: jax.Array) -> dict[str, jax.Array]:
+        """Raw observations (B, …) → one normalised model step: prop (B, 21) and xyz/rgb (B, N, 3) or goal
+        (B, G) (``docs/architecture.md`` §2 without the T axis). ``keys`` (B,) are used only by random
+        downsampling."""
+        ns, cfg = self.norm_stats, self.model
+        out = {"prop": ns.normalize_prop({k: raw[k] for k in layout.PROP_KEYS})}
+        if cfg.obs_modality == "goal":
+            out["goal"] = ns.normalize_goal(raw[layout.GOAL])
+            return out
+        xyz = jnp.asarray(raw[layout.POINTCLOUD_XYZ], jnp.float32)
+        rgb = jnp.asarray(raw[layout.POINTCLOUD_RGB])
+        mask = raw.get(layout.POINTCLOUD_MASK)
+        kwargs = {"xyz_min": ns.pcd_xyz_min, "xyz_max": ns.pcd_xyz_max, "num_points": cfg.num_points}
+        if self.downsample == "random" and xyz.shape[-2] > cfg.num_points:
+            if mask is None:
+                mask = jnp.ones(xyz.shape[:-1], bool)
+
+            def one(x: jax.Array, c: jax.Array, m: jax.Array, k: jax.Array) -> tuple:
+                k = jax.random.fold_in(k, POINTCLOUD_KEY_SALT)
+                return preprocess_pointcloud(x, c, m, method="random", key=k, **kwargs)
+
+            xyz_n, rgb_n, _ = jax.vmap(one)(xyz, rgb, mask, keys)
+        else:
+            xyz_n, rgb_n, _ = preprocess_pointcloud(xyz, rgb, mask, method="fps", **kwargs)
+        out["xyz"], out["rgb"] = xyz_n, rgb_n
+        return out
+
+    # --- the token cache ------------------------------------------------------------------------------
+    def _window(self, params: Params, state: PolicyState, obs: Mapping[str, jax.Array]) -> jax.Array:
+        """(B, T_o, F, E): the history with the newest step's tokens appended; a fresh element's history
+        repeats the newest step."""
+        new = networks.tokenize(self.model, params, dict(obs))  # (B, F, E)
+        fresh = (state.count == 0)[:, None, None, None]
+        history = jnp.where(fresh, new[:, None], state.tokens)
+        return jnp.concatenate([history, new[:, None]], axis=1)
+
+    @staticmethod
+    def _advance(window: jax.Array, state: PolicyState) -> PolicyState:
+        return PolicyState(window[:, 1:], jnp.minimum(state.count + 1, jnp.iinfo(jnp.int32).max - 1))
+
+    def observe_normalized(
+        self, params: Params, state: PolicyState, obs: Mapping[str, jax.Array]
+    ) -> PolicyState:
+        """Push a normalised step into the history without sampling."""
+        return self._advance(self._window(params, state, obs), state)
+
+    def act_normalized(
+        self, params: Params, state: PolicyState, obs: Mapping[str, jax.Array], keys: jax.Array
+    ) -> tuple[ActionChunk, PolicyState]:
+        """Push a normalised step and sample each element's chunk with its own key."""
+        window = self._window(params, state, obs)
+
+        def one(w: jax.Array, k: jax.Array) -> jax.Array:
+            return diffusion.sample_from_tokens(self.model, params, w[None], k)[0]
+
+        actions = jax.vmap(one)(window, keys)
+        chunk = ActionChunk(actions, self.norm_stats.unnormalize_actions(actions))
+        return chunk, self._advance(window, state)
+
+    # --- raw observation → chunk ----------------------------------------------------------------------
+    def observe(
+        self, params: Params, state: PolicyState, raw: Mapping[str, jax.Array], keys: jax.Array
+    ) -> PolicyState:
+        return self.observe_normalized(params, state, self.normalize(raw, keys))
+
+    def act(
+        self, params: Params, state: PolicyState, raw: Mapping[str, jax.Array], keys: jax.Array
+    ) -> tuple[ActionChunk, PolicyState]:
+        """Raw observations (B, …) and keys (B,) → (the chunk, the next state)."""
+        return self.act_normalized(params, state, self.normalize(raw, keys), keys)
+
+
+# --- host-side batching (shared by Policy and the server) ------------------------------------------------
+def point_buckets(num_points: int, max_points: int) -> tuple[int, ...]:
+    """Compiled cloud sizes: N (clouds of ≤ N points are padded to N), then doubling up to ``max_points``."""
+    if max_points < num_points:
+        raise ValueError(f"max_points={max_points} is below the model's num_points={num_points}")
+    out = [num_points]
+    while out[-1] < max_points:
+        out.append(min(2 * out[-1], max_points))
+    return tuple(out)
+
+
+def bucket_for(n: int, buckets: tuple[int, ...]) -> int:
+    """The smallest bucket ≥ n."""
+    for b in buckets:
+        if n <= b:
+            return b
+    raise ValueError(f"{n} exceeds the largest bucket {buckets[-1]}")
+
+
+def cloud_bucket(obs: Mapping[str, np.ndarray], buckets: tuple[int, ...]) -> int:
+    """The compiled cloud size for a validated observation (0 when it has no cloud)."""
+    if layout.POINTCLOUD_XYZ not in obs:
+        return 0
+    return bucket_for(obs[layout.POINTCLOUD_XYZ].shape[0], buckets)
+
+
+def batch_observations(
+    observations: list[Mapping[str, np.ndarray]], modality: str, points: int, batch_size: int
+) -> dict[str, np.ndarray]:
+    """Validated observations → one (batch_size, …) numpy batch; clouds padded to ``points`` rows with
+    mask False, the batch padded by repeating the first observation (its results are discarded)."""
+    if not 0 < len(observations) <= batch_size:
+        raise ValueError(f"need 1 to {batch_size} observations, got {len(observations)}")
+    rows = list(observations) + [observations[0]] * (batch_size - len(observations))
+    out = {k: np.stack([o[k] for o in rows]) for k in layout.PROP_KEYS}
+    if modality == "goal":
+        out[layout.GOAL] = np.stack([o[layout.GOAL] for o in rows])
+        return out
+    xyz = np.zeros((batch_size, points, 3), np.float32)
+    rgb = np.zeros((batch_size, points, 3), np.uint8)
+    mask = np.zeros((batch_size, points), bool)
+    for i, o in enumerate(rows):
+        m = o[layout.POINTCLOUD_XYZ].shape[0]
+        xyz[i, :m] = o[layout.POINTCLOUD_XYZ]
+        rgb[i, :m] = o[layout.POINTCLOUD_RGB]
+        mask[i, :m] = o.get(layout.POINTCLOUD_MASK, True)
+    out[layout.POINTCLOUD_XYZ], out[layout.POINTCLOUD_RGB], out[layout.POINTCLOUD_MASK] = xyz, rgb, mask
+    return out
+
+
+def key_data(key: Any) -> np.ndarray:
+    """A PRNG key (typed ``jax.random.key`` or legacy uint32 (2,)) → its (2,) uint32 data."""
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    data = np.asarray(key)
+    if data.dtype != np.uint32 or data.shape != (2,):
+        raise ValueError(
+            f"expected a threefry PRNG key (uint32 data of shape (2,)), got {data.dtype} {data.shape}"
+        )
+    return data
+
+
+@functools.cache
+def _jitted(core: PolicyCore, method: str) -> Any:
+    """One jitted function per (equal) core and method, shared by every Policy of that model."""
+    return jax.jit(getattr(core, method))
+
+
+# --- the host-side policy -------------------------------------------------------------------------------
+class Policy:
+    """One episode of a bundle's policy on this host: ``act(raw_obs) -> {part: (T_a, d)}``, ``reset()``.
+
+    ``raw_obs`` is one step of ``docs/architecture.md`` §1 (numpy). Clouds may have any number of points up
+    to ``max_points`` (default 4·N); each cloud-size bucket compiles once, on first use (:meth:`warmup`
+    compiles the N-point one ahead). Without a ``key`` each call draws one from the policy's seeded RNG.
+    """
+
+    def __init__(
+        self,
+        bundle: Bundle,
+        *,
+        downsample: Literal["fps", "random"] = "fps",
+        max_points: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.bundle = bundle
+        self.core = PolicyCore.from_bundle(bundle, downsample)
+        self.spec = self.core.obs_spec(max_points)
+        self.point_buckets = self.core.point_buckets(self.spec.max_points)
+        self._normalize = _jitted(self.core, "normalize")
+        self._act = _jitted(self.core, "act_normalized")
+        self._observe = _jitted(self.core, "observe_normalized")
+        self._rng = np.random.default_rng(seed)
+        self._state = self.core.init_state(1)
+
+    @classmethod
+    def load(cls, path: str, **kwargs: Any) -> Policy:
+        """A policy from a bundle directory (``brs_jax.checkpoint.load_bundle``)."""
+        return cls(load_bundle(path), **kwargs)
+
+    @property
+    def steps(self) -> int:
+        """Observations pushed into the history this episode."""
+        return int(self._state.count[0])
+
+    def reset(self) -> None:
+        """Start a new episode (empty history)."""
+        self._state = self.core.init_state(1)
+
+    def _prepare(self, raw_obs: Mapping[str, Any], key: Any) -> tuple[dict[str, jax.Array], np.ndarray]:
+        obs = protocol.validate_observation(raw_obs, self.spec)
+        points = cloud_bucket(obs, self.point_buckets)
+        keys = (key_data(key) if key is not None else self._rng.integers(0, 2**32, 2, dtype=np.uint32))[None]
+        batch = batch_observations([obs], self.spec.modality, points, 1)
+        return self._normalize(batch, keys), keys
+
+    def observe(self, raw_obs: Mapping[str, Any], key: Any = None) -> None:
+        """Push an observation into the history without sampling (the reference's first read)."""
+        obs, _ = self._prepare(raw_obs, key)
+        self._state = self._observe(self.bundle.params, self._state, obs)
+
+    def step(self, raw_obs: Mapping[str, Any], key: Any = None) -> ActionChunk:
+        """Push an observation and sample: the numpy chunk, normalised (T_a, 21) and raw parts (T_a, d)."""
+        obs, keys = self._prepare(raw_obs, key)
+        chunk, self._state = self._act(self.bundle.params, self._state, obs, keys)
+        chunk = jax.device_get(chunk)
+        return ActionChunk(
+            np.asarray(chunk.normalized[0]), {k: np.asarray(v[0]) for k, v in chunk.parts.items()}
+        )
+
+    def act(self, raw_obs: Mapping[str, Any], key: Any = None) -> dict[str, np.ndarray]:
+        """Push an observation and sample: the raw action parts {ACTION_KEYS: (T_a, d)}."""
+        return self.step(raw_obs, key).parts
+
+    def warmup(self, raw_obs: Mapping[str, Any]) -> None:
+        """Compile for ``raw_obs``'s cloud size now (one throw-away step; the history is left empty)."""
+        self.step(raw_obs)
+        self.reset()
