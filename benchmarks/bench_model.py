@@ -1,0 +1,213 @@
+"""WB-VIMA model benchmark: inference latency on the server path and the training step, one JSON line.
+
+Inference (batch 1, 4096 points, T_o 2, DDIM 16): the realistic server path, ``diffusion.infer_step``:
+encode only the newest observation, reuse the previous step's cached tokens, run the GPT and the 3 × 16
+UNet steps, all in one compiled program. Also timed: the full-window ``sample`` (both steps encoded, what
+a cache-less server pays), ``encode_step`` alone and the sampler from tokens alone.
+
+Training (batch 64, 4096 points): loss + gradient + optax AdamW update (the reference's weight-decay mask
+and global-norm clipping), jitted, with the PointNet's sparse (argmax) backward and with plain autodiff.
+``*_bf16``: the opt-in bfloat16 PointNet (``pointnet_dtype``). ``peak_rss_mb`` is taken after the default training measurement (the autodiff runs need more memory;
+``peak_rss_mb_end`` is the whole run's).
+
+Every timing is a median after warm-up. Progress goes to stderr; stdout gets exactly one JSON line.
+
+    python benchmarks/bench_model.py                  # everything (a few minutes on 2 cores)
+    python benchmarks/bench_model.py --quick          # fewer repetitions, no unchunked-autodiff/bf16 training
+    python benchmarks/bench_model.py --skip-train     # inference only
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import sys
+import time
+
+import jax
+import numpy as np
+import optax
+
+from brs_jax import diffusion, networks
+from brs_jax.compile_cache import enable_compilation_cache
+
+
+def log(msg: str) -> None:
+    print(f"[bench_model] {msg}", file=sys.stderr, flush=True)
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def timings_ms(fn, n: int, warmup: int) -> np.ndarray:
+    """Wall time of ``fn()`` (which must block until its result is ready), after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return np.asarray(out)
+
+
+def bench_inference(cfg: networks.ModelConfig, params: dict, n: int) -> dict:
+    obs = networks.fake_obs(cfg, 1, jax.random.PRNGKey(1))
+    frame0 = {k: v[:, 0] for k, v in obs.items()}
+    frame1 = {k: v[:, 1] for k, v in obs.items()}
+    history = jax.block_until_ready(diffusion.encode_step(cfg, params, frame0)[:, None])
+    keys = iter(jax.random.split(jax.random.PRNGKey(2), 10 * n + 100))
+
+    def server_step() -> None:
+        actions, _ = diffusion.infer_step(cfg, params, history, frame1, next(keys))
+        jax.block_until_ready(actions)
+
+    t = time.perf_counter()
+    server_step()
+    log(f"infer_step compiled in {time.perf_counter() - t:.1f} s")
+    infer = timings_ms(server_step, n, warmup=5)
+    tokens = jax.block_until_ready(networks.tokenize(cfg, params, obs))
+    full = timings_ms(
+        lambda: jax.block_until_ready(diffusion.sample(cfg, params, obs, next(keys))), max(n // 2, 10), 3
+    )
+    enc = timings_ms(
+        lambda: jax.block_until_ready(diffusion.encode_step(cfg, params, frame1)), max(n // 2, 10), 3
+    )
+    dec = timings_ms(
+        lambda: jax.block_until_ready(diffusion.sample_from_tokens(cfg, params, tokens, next(keys))),
+        max(n // 2, 10),
+        3,
+    )
+    return {
+        "infer_p50_ms": float(np.median(infer)),
+        "infer_p90_ms": float(np.percentile(infer, 90)),
+        "infer_calls": int(n),
+        "infer_full_window_p50_ms": float(np.median(full)),
+        "encode_step_p50_ms": float(np.median(enc)),
+        "sample_from_tokens_p50_ms": float(np.median(dec)),
+    }
+
+
+def make_train_step(cfg: networks.ModelConfig, params: dict):
+    # The reference's optimiser (spec d): AdamW(7e-4, wd 0.1 on the GPT matrices only), clip 1.0.
+    opt = optax.chain(
+        optax.clip_by_global_norm(1.0),
+        optax.adamw(
+            7e-4, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.1, mask=networks.weight_decay_mask(params)
+        ),
+    )
+
+    @jax.jit
+    def step(params: dict, opt_state: optax.OptState, batch: dict, key: jax.Array) -> tuple:
+        (value, _), grads = jax.value_and_grad(lambda p: diffusion.loss(cfg, p, batch, key), has_aux=True)(
+            params
+        )
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, value
+
+    return step, opt.init(params)
+
+
+def time_train_steps(step, params: dict, opt_state: optax.OptState, batch: dict, n: int) -> np.ndarray:
+    """Milliseconds per step for ``n`` steps after one warm-up step (the state carries over, as in training)."""
+    state = {"p": params, "s": opt_state, "i": 1}
+
+    def one() -> None:
+        state["p"], state["s"], v = step(state["p"], state["s"], batch, jax.random.PRNGKey(state["i"]))
+        state["i"] += 1
+        jax.block_until_ready(v)
+
+    return timings_ms(one, n, warmup=1)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def bench_train(cfg: networks.ModelConfig, params: dict, batch_size: int, n: int, quick: bool) -> dict:
+    """Default (sparse PointNet backward, chunked), then plain autodiff chunked and, unless ``quick``, plain
+    autodiff in one batched PointNet pass (its better form: through the chunked loop autodiff stores every
+    iteration's activations)."""
+    batch = networks.fake_batch(cfg, batch_size, jax.random.PRNGKey(3))
+    modes = [("", {}), ("_autodiff", {"pointnet_backward": "autodiff"})]
+    if not quick:
+        modes.append(
+            ("_autodiff_unchunked", {"pointnet_backward": "autodiff", "pointnet_chunk": 2 * batch_size})
+        )
+        modes.append(("_bf16", {"pointnet_dtype": "bfloat16"}))
+    out = {}
+    for suffix, changes in modes:
+        step, opt_state = make_train_step(dataclasses.replace(cfg, **changes), params)
+        t = time.perf_counter()
+        p, opt_state, value = step(params, opt_state, batch, jax.random.PRNGKey(0))
+        jax.block_until_ready(value)
+        log(f"train step{suffix or ' (default)'} compiled + first step in {time.perf_counter() - t:.1f} s")
+        ms = time_train_steps(step, p, opt_state, batch, n)
+        out[f"train_step_ms_b{batch_size}{suffix}"] = float(np.median(ms))
+        out[f"train_samples_per_s_b{batch_size}{suffix}"] = float(batch_size / np.median(ms) * 1e3)
+        if not suffix:  # ru_maxrss only grows: take it before the autodiff runs
+            out["peak_rss_mb"] = peak_rss_mb()
+        log(f"train step{suffix or ' (default)'} median {np.median(ms):.0f} ms over {n}")
+        del step, opt_state, p
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="fewer repetitions (50 inference calls, 2 train steps)"
+    )
+    parser.add_argument("--skip-train", action="store_true", help="only the inference measurements")
+    parser.add_argument("--train-batch", type=int, default=64, help="training batch size (default 64)")
+    parser.add_argument(
+        "--infer-calls", type=int, default=None, help="timed inference calls (default 100, quick 50)"
+    )
+    parser.add_argument(
+        "--train-steps", type=int, default=None, help="timed train steps (default 4, quick 2)"
+    )
+    args = parser.parse_args(argv)
+    enable_compilation_cache()
+    cfg = networks.ModelConfig()
+    params = networks.init(cfg, jax.random.PRNGKey(0))
+    result = {
+        "bench": "model",
+        "device": f"{jax.devices()[0].platform}: {cpu_name()} ({os.cpu_count()} cores)",
+        "jax": jax.__version__,
+        "n_params": networks.count_params(params),
+        "num_points": cfg.num_points,
+        "ddim_steps": cfg.num_inference_steps,
+        "load_avg_start": os.getloadavg()[0],
+    }
+    n_infer = args.infer_calls or (50 if args.quick else 100)
+    log(f"inference: batch 1, {cfg.num_points} points, {n_infer} timed calls")
+    result.update(bench_inference(cfg, params, n_infer))
+    log("inference with the bfloat16 PointNet (opt-in, not the reference's numerics)")
+    bf16 = bench_inference(dataclasses.replace(cfg, pointnet_dtype="bfloat16"), params, n_infer)
+    keep = ("infer_p50_ms", "infer_p90_ms", "encode_step_p50_ms")
+    result.update({f"{k}_bf16": v for k, v in bf16.items() if k in keep})
+    if not args.skip_train:
+        n_train = args.train_steps or (2 if args.quick else 4)
+        log(f"training: batch {args.train_batch}, {n_train} timed steps per PointNet backward mode")
+        result.update(bench_train(cfg, params, args.train_batch, n_train, args.quick))
+    result.setdefault("peak_rss_mb", peak_rss_mb())
+    result["peak_rss_mb_end"] = peak_rss_mb()
+    result["load_avg_end"] = os.getloadavg()[0]
+    print(json.dumps(result), flush=True)
+
+
+if __name__ == "__main__":
+    main()
