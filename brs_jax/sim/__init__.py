@@ -1,0 +1,14 @@
+"""The batched MJX simulator of the Galaxea R1: model, controllers, tasks, experts, point clouds, collection,
+rendering. Environments are built with ``brs_jax.mjx_env.make``."""
+
+import contextlib
+import os
+import sys
+
+# Offscreen rendering without a display (render.py); must be set before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# mujoco.mjx prints a notice to stdout when the optional Warp backend is absent; keep stdout for results
+# (the collector's and the benchmark's JSON lines).
+with contextlib.redirect_stdout(sys.stderr):
+    from mujoco import mjx  # noqa: F401

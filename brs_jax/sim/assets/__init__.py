@@ -1,0 +1,1 @@
+"""Package data of the simulator: the R1 kinematics JSON (``r1_kinematics.json``)."""
