@@ -24,8 +24,9 @@ from tests.hw.servo_emulator import (
     unstuff,
 )
 
-# Generous latency so that a loaded machine never fakes a timeout; fault tests inject real ones.
-TEST_LATENCY_MS = 15.0
+# Generous latency (a ~105 ms packet timeout) so that a loaded machine never fakes a timeout (15 ms timed out
+# once at load 7); fault tests inject real ones.
+TEST_LATENCY_MS = 50.0
 
 
 @pytest.fixture

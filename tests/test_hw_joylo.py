@@ -22,7 +22,7 @@ from tests.hw.servo_emulator import (
     make_joylo_emulator,
 )
 
-LATENCY_MS = 15.0
+LATENCY_MS = 50.0
 # The spec's table (hardware_spec.md a), restated here as the oracle.
 SIGNS = {"left": (-1, -1, 1, 1, 1, 1), "right": (-1, -1, 1, 1, -1, 1)}
 RESET = {"left": (1.56, 2.94, -2.54, 0, 0, 0), "right": (-1.56, 2.94, -2.54, 0, 0, 0)}
