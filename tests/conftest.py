@@ -17,3 +17,27 @@ enable_compilation_cache()
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+# --- simulated tasks: a test module sets ``TASK = "<name>"`` and gets these, built once per module -----------
+@pytest.fixture(scope="module")
+def env(request: pytest.FixtureRequest):
+    from brs_jax import mjx_env
+
+    return mjx_env.make(request.module.TASK)
+
+
+@pytest.fixture(scope="module")
+def single(env):
+    """Batch 1: the unbatched environment, jitted."""
+    import jax
+
+    return jax.jit(env.reset), jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def runner(env):
+    """The task's scripted expert, batched and jitted (``brs_jax.sim.collect``)."""
+    from brs_jax.sim import collect
+
+    return collect.ExpertRunner.build(env)

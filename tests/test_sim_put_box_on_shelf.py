@@ -13,27 +13,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brs_jax import data, layout, mjx_env
+from brs_jax import data, layout
 from brs_jax.sim import collect, r1, render
 
+TASK = "put_box_on_shelf"  # the env, single and runner fixtures of conftest.py
 BATCH = 4
 N = 4096
-
-
-@pytest.fixture(scope="module")
-def env():
-    return mjx_env.make("put_box_on_shelf")
-
-
-@pytest.fixture(scope="module")
-def single(env):
-    """Batch 1: the unbatched environment, jitted."""
-    return jax.jit(env.reset), jax.jit(env.step)
-
-
-@pytest.fixture(scope="module")
-def runner(env):
-    return collect.ExpertRunner.build(env)
 
 
 @pytest.fixture(scope="module")

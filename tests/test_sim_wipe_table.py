@@ -13,27 +13,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brs_jax import data, layout, mjx_env
+from brs_jax import data, layout
 from brs_jax.normalize import NormStats
 from brs_jax.sim import collect, render
 
+TASK = "wipe_table"  # the env, single and runner fixtures of conftest.py
 BATCH = 4
-
-
-@pytest.fixture(scope="module")
-def env():
-    return mjx_env.make("wipe_table")
-
-
-@pytest.fixture(scope="module")
-def single(env):
-    """Batch 1: the unbatched environment, jitted."""
-    return jax.jit(env.reset), jax.jit(env.step)
-
-
-@pytest.fixture(scope="module")
-def runner(env):
-    return collect.ExpertRunner.build(env)
 
 
 @pytest.fixture(scope="module")

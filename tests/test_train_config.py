@@ -12,8 +12,9 @@ from brs_jax.train import ExperimentConfig, TrainConfig, load_experiment, resume
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-@pytest.mark.parametrize("name", ["wbvima", "quickstart", "smoke"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.py")))
 def test_config_files_load_and_round_trip_through_json(name):
+    """Every experiment file under configs/ builds, and its config survives the JSON round trip."""
     cfg = load_experiment(CONFIGS / f"{name}.py")
     assert isinstance(cfg, ExperimentConfig) and hash(cfg)
     assert config_lib.from_dict(ExperimentConfig, config_lib.to_dict(cfg)) == cfg

@@ -61,7 +61,7 @@ class SimR1Backend:
 
         def control(cs: Any, upper: Any, base: Any, strokes: Any) -> Any:
             cmd = controllers.Command(base, upper, strokes)
-            cmd = env._task_command(state0, cmd)  # the task's restrictions (hook of brs_jax.sim.env_base)
+            cmd = env.restrict_command(state0, cmd)  # the task's restrictions, as in the batched env
             return controllers.tick(cs, cmd, env.base_kp, env.base_kv, env.upper_step)
 
         self._control = jax.jit(control)

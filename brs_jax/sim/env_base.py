@@ -111,8 +111,9 @@ class R1Env:
         """Set what the randomisation decides beyond ``qpos`` (e.g. mocap poses). Default: nothing."""
         return data
 
-    def _task_command(self, state: State, command: controllers.Command) -> controllers.Command:
-        """Restrict a command (e.g. lock joints). Default: unchanged."""
+    def restrict_command(self, state: State, command: controllers.Command) -> controllers.Command:
+        """The task's restrictions of a command (e.g. locked joints), public because the real-time simulated R1
+        (``brs_jax.hw.sim_backend``) applies them too. Default: unchanged."""
         return command
 
     def _task_pre_physics(
@@ -225,7 +226,7 @@ class R1Env:
         command = controllers.command_from_action(
             jnp.asarray(action, jnp.float32), self.norm_stats, self.task_spec.gripper_close_stroke
         )
-        command = self._task_command(state, command)
+        command = self.restrict_command(state, command)
         data, task = self._task_pre_physics(state, state.data, command)
         m = self.episode_model(task)
         data, cs = self._physics(m, data, info["controller"], command)

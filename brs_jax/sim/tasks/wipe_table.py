@@ -217,7 +217,7 @@ class WipeTable(R1Env):
         idx = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(dist))
         return cand[idx]
 
-    def _task_command(self, state: State, command: controllers.Command) -> controllers.Command:
+    def restrict_command(self, state: State, command: controllers.Command) -> controllers.Command:
         locked = jnp.asarray(self.config.locked_torso, jnp.float32)
         return controllers.Command(
             jnp.zeros(3, jnp.float32), command.upper.at[0:2].set(locked), command.gripper_stroke
