@@ -648,7 +648,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
             "examples:\n"
-            "  python -m brs_jax.train --config configs/quickstart.py --workdir runs/quick\n"
+            "  python -m brs_jax.train --config configs/synthetic.py --workdir runs/synthetic \\\n"
+            "      data.paths='(\"runs/synthetic.h5\",)'\n"
             "  python -m brs_jax.train --config configs/wbvima.py --workdir runs/shelves \\\n"
             "      data.paths='(\"data/shelves.h5\",)' train.batch_size=64\n"
             "  python -m brs_jax.train --config configs/wbvima.py --workdir runs/shelves --resume\n\n"

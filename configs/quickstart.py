@@ -1,48 +1,62 @@
-"""Quickstart: a small WB-VIMA (the reference architecture at a quarter of its width, 512-point clouds)
-trained for 1000 steps at batch 32, a first real training run that fits a CPU.
+"""Quickstart, the embedded main job: WB-VIMA on the simulated ``wipe_table`` task (state-based: the goal and
+the proprioception, no point cloud), trained on expert demonstrations collected by the job itself.
 
-Command (synthetic BRS data; any BRS training file works the same way)::
+Command (collect → train → export → evaluate; ``scripts/quickstart.sh`` also sets up the venv first)::
 
-    python -c "from brs_jax.data.synthetic import write_synthetic_training_file as w; w('runs/synthetic.h5', num_demos=24, lengths=[60] * 24, num_points=(400, 512))"
-    python -m brs_jax.train --config configs/quickstart.py --workdir runs/quickstart data.paths='("runs/synthetic.h5",)'
-    python -m brs_jax.export --workdir runs/quickstart --out runs/quickstart_bundle
+    python -m brs_jax.quickstart --workdir runs/quickstart
 
-Expected runtime (measured twice on the 2-core CPU, 2026-12-13, cold compilation cache, other jobs running at
-load 4-6): 211 s and 337 s wall, 158 s and 147 s of CPU time (so ≈ 2.5 min on a quiet machine), 1.3 GB peak
-memory.
-Expected result (measured, the synthetic data above, both runs alike): train/loss 185 at step 10 → 42 at
-step 1000; val/l1 105 (step 250) → 95 → 89 → 88 (step 1000), val/diffusion_loss 75 → 53 → 50 → 50;
-checkpoints 500, 750, 1000 kept.
+Training alone, on a file from ``python -m brs_jax.sim.collect --task wipe_table``::
+
+    python -m brs_jax.train --config configs/quickstart.py --workdir runs/qs_train data.paths='("data/wipe_table.h5",)'
+
+Expected runtime (measured twice on 2026-12-13 on the 2-core CPU from a fresh copy with an empty
+compilation cache, other jobs running at load 5–7): ``scripts/quickstart.sh`` took 13 min 57 s and 17 min
+24 s wall, setup (pip, warm cache) included — run 2: collect 126 s, train 489 s (4000 steps, 8.5 steps/s),
+export 2 s, evaluate 140 s; the job used ≈ 660 s of CPU time, so ≈ 8–10 min on a quiet machine (an
+estimate). Both runs gave identical results.
+Expected result (64 episodes per controller, seeds 100000–100063): entire-task success policy 56.2 %
+[44.1, 67.7], no-op 0.0 % [0.0, 5.7], expert 100 %; the policy touches the table in every episode and
+reaches the goal in 73 %; final training loss 0.30 (docs/quickstart.md).
 """
 
 from brs_jax.data import DataConfig
-from brs_jax.data.synthetic import SYNTHETIC_TASK
 from brs_jax.networks import ModelConfig
+from brs_jax.quickstart import JobConfig
 from brs_jax.train import ExperimentConfig, TrainConfig
-
-NUM_POINTS = 512
 
 
 def get_config() -> ExperimentConfig:
     model = ModelConfig(
-        num_points=NUM_POINTS,
+        obs_modality="goal",
         embed_dim=64,
+        n_head=4,
         prop_hidden_dim=64,
-        pointnet_hidden_dim=64,
+        goal_hidden_dim=64,
         diffusion_step_embed_dim=32,
-        unet_down_dims=(32, 64),
+        # One UNet level: with T_a = 8 two down-sampling levels (8 → 4 → 2) trained ~10× slower here.
+        unet_down_dims=(64,),
+        # Sampling only (training does not read it): 50 DDIM steps instead of the reference's 16 leave less
+        # residual noise in the joint targets; wipe_table's contact criterion is sensitive to it.
+        num_inference_steps=50,
     )
-    data = DataConfig(task=SYNTHETIC_TASK, num_points=NUM_POINTS)
+    data = DataConfig(val_fraction=0.05)  # paths: set by brs_jax.quickstart to the collected file
     train = TrainConfig(
-        num_steps=1000,
+        num_steps=4000,
         batch_size=32,
         lr=1e-3,
         lr_min=1e-5,
         warmup_steps=100,
-        cosine_steps=1000,
-        log_every=10,
-        val_every=250,
-        val_batches=4,
-        checkpoint_every=250,
+        cosine_steps=4000,
+        ema=True,
+        ema_decay=0.995,
+        log_every=100,
+        val_every=0,
+        checkpoint_every=1000,
     )
     return ExperimentConfig(model=model, data=data, train=train)
+
+
+def get_job() -> JobConfig:
+    return JobConfig(
+        task="wipe_table", demos=400, eval_episodes=64, eval_batch=32, eval_seed=100_000, videos=2
+    )
