@@ -252,7 +252,8 @@ def sim_r1():
 
 def test_async_runner_on_the_simulated_r1_drops_stale_actions_by_measured_latency(sim_r1):
     from brs_jax.policy import Policy
-    from tests.test_policy import TINY_GOAL, tiny_bundle
+    from tests.fixtures.small_model import TINY_GOAL
+    from tests.test_policy import tiny_bundle
 
     backend, r1 = sim_r1
     policy = Policy(tiny_bundle(TINY_GOAL, backend.task_spec))
@@ -284,7 +285,8 @@ def test_a_served_policy_drives_the_simulated_r1(sim_r1, tmp_path):
     """The whole deployment path: a bundle served by `python -m brs_jax.serve`, the numpy client, the runner,
     the simulated R1 (what `python -m brs_jax.client --robot sim` runs)."""
     from brs_jax.client import run_on_r1
-    from tests.test_policy import TINY_GOAL, save_tiny_bundle
+    from tests.fixtures.small_model import TINY_GOAL
+    from tests.test_policy import save_tiny_bundle
     from tests.test_serve import start_server
 
     backend, r1 = sim_r1

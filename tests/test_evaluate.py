@@ -26,26 +26,12 @@ from brs_jax.checkpoint import Bundle
 from brs_jax.data import DataConfig
 from brs_jax.data.synthetic import write_synthetic_training_file
 from brs_jax.metrics import read_csv
-from brs_jax.networks import ModelConfig
 from brs_jax.policy import ActionChunk, PolicyCore
 from brs_jax.train import EvalConfig, ExperimentConfig, TrainConfig, load_hooks, train
+from tests.fixtures.small_model import TINY_GOAL
 
 BATCH, STEPS = 2, 12
 FAST = {"xla_backend_optimization_level": 0}
-TINY_GOAL = ModelConfig(
-    obs_modality="goal",
-    embed_dim=32,
-    prop_hidden_dim=32,
-    goal_hidden_dim=32,
-    n_head=4,
-    n_layer=1,
-    n_positions=16,
-    diffusion_step_embed_dim=16,
-    unet_down_dims=(16,),
-    unet_n_groups=4,
-    num_inference_steps=4,
-    action_decoding="flat",  # one UNet: a third of the sampler's compile; the bridge is what is tested here
-)
 # (action_execute_start_idx, action_repeat) of the schedule probes.
 PROBES = ((0, 1), (1, 1), (3, 2))
 

@@ -21,24 +21,8 @@ from brs_jax.normalize import NormStats
 from brs_jax.pointnet import preprocess_pointcloud
 from brs_jax.policy import Policy, PolicyCore, batch_observations, bucket_for, point_buckets
 from brs_jax.protocol import ProtocolError
+from tests.fixtures.small_model import TINY, TINY_GOAL
 
-# A tiny WB-VIMA (the reference architecture, narrow, one UNet level, 4 DDIM steps): compiles in seconds.
-TINY = ModelConfig(
-    num_points=64,
-    embed_dim=32,
-    prop_hidden_dim=32,
-    pointnet_hidden_dim=32,
-    n_head=4,
-    n_layer=1,
-    n_positions=16,
-    diffusion_step_embed_dim=16,
-    unet_down_dims=(16,),
-    unet_n_groups=4,
-    num_inference_steps=4,
-)
-# The goal model (state-based tasks) decodes all 21 dims with one UNet ("flat"): a third of the sampler's
-# compile time; the head is irrelevant to the bridge, which the point-cloud model tests with the real one.
-TINY_GOAL = dataclasses.replace(TINY, obs_modality="goal", action_decoding="flat")
 TASK = layout.REFERENCE_TASKS["put_items_onto_shelves"]
 GOAL_TASK = dataclasses.replace(TASK, goal_low=(0.5, -0.7, 0.5), goal_high=(1.0, 0.2, 0.6))
 
