@@ -298,10 +298,9 @@ def markdown_table(agg: Mapping[str, Any], references: Mapping[str, Any] | None 
 
 def plot(agg: Mapping[str, Any], path: str | Path, title: str = "") -> Path:
     """Bars of the mean success rate with ±1 std error bars, one dot per seed (the paper's figure)."""
-    import matplotlib
+    from brs_jax.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     vs = list(agg["variants"].values())
     x = np.arange(len(vs))
@@ -323,11 +322,7 @@ def plot(agg: Mapping[str, Any], path: str | Path, title: str = "") -> Path:
     ax.set_ylabel("success rate % (mean ± std over seeds)")
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 # --- the runner ---------------------------------------------------------------------------------------------

@@ -478,10 +478,9 @@ def render_episode(env: R1Env, frames: Mapping[str, Any], path: str | Path, rend
 
 def plot_success(reports: Mapping[str, Mapping[str, Any]], path: str | Path, title: str = "") -> Path:
     """Grouped bars: the entire task and each sub-task per controller, with Wilson 95 % intervals."""
-    import matplotlib
+    from brs_jax.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = list(reports)
     first = reports[names[0]]
@@ -502,11 +501,7 @@ def plot_success(reports: Mapping[str, Mapping[str, Any]], path: str | Path, tit
     ax.set_title(title or f"{first['episodes']} episodes")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(axis="y", alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def write_outputs(

@@ -3,14 +3,12 @@ recorded colours, with the task's crop box) and the episode's actions over time,
 
 from __future__ import annotations
 
-import os
-
 import h5py
 import numpy as np
 
 from brs_jax import layout
 from brs_jax.data import keys
-from brs_jax.data.h5io import DataError, EpisodeRef, list_episodes, open_group, temp_path_beside
+from brs_jax.data.h5io import DataError, EpisodeRef, list_episodes, open_group
 from brs_jax.data.lowdim import read_lowdim
 
 
@@ -18,10 +16,9 @@ def show_episode(
     path: str, out_png: str, *, episode: int = 0, frame: int = 0, task_spec: layout.TaskSpec | None = None
 ) -> str:
     """Write the PNG for episode number ``episode`` (0-based, file order) of ``path`` at step ``frame``."""
-    import matplotlib
+    from brs_jax.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     refs = list_episodes(path)
     if not 0 <= episode < len(refs):
@@ -81,13 +78,5 @@ def show_episode(
         ax.set_xlabel("time (s)")
     fig.suptitle(f"{ref.name} — {ref.length} steps ({ref.length / layout.POLICY_HZ:.1f} s)")
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
-    tmp = temp_path_beside(out_png)
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, out_png)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    save_figure(fig, out_png, dpi=fig.dpi, tight=False)
     return out_png

@@ -111,10 +111,9 @@ def pointcloud_png(
     obs: dict[str, Any], path: str | os.PathLike, title: str = "", index: int | None = None
 ) -> Path:
     """Top and side views of an observation's point cloud (base-COM frame), points in their colors."""
-    import matplotlib
+    from brs_jax.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     obs = jax.device_get(_unbatch(obs, index))
     mask = np.asarray(obs[layout.POINTCLOUD_MASK], bool)
@@ -129,11 +128,7 @@ def pointcloud_png(
         ax.set_title(name)
         ax.grid(alpha=0.3)
     fig.suptitle(title or f"{mask.sum()} points, base-COM frame")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def render_expert_episode(
