@@ -33,14 +33,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -77,22 +75,11 @@ class AblationSpec:
         return config_lib.replace_path(cfg, "data.paths", tuple(str(p) for p in data_paths))
 
 
-def _import_file(path: str | Path) -> ModuleType:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"ablation config {str(path)!r} does not exist")
-    spec = importlib.util.spec_from_file_location(f"brs_jax_ablation_{path.stem}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def load_spec(path: str | Path, overrides: Sequence[str] = ()) -> AblationSpec:
     """Read an ablation config file (module docstring); ``overrides`` apply to every variant's base."""
     from brs_jax import config as config_lib
 
-    module = _import_file(path)
+    module = config_lib.import_config_module(path)
     required = ("get_config", "VARIANTS", "TASK", "DEMOS", "SEEDS", "EVAL_EPISODES", "EVAL_BATCH")
     missing = [name for name in required if not hasattr(module, name)]
     if missing:

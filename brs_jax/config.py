@@ -23,8 +23,8 @@ class ConfigError(ValueError):
     """An unknown field, a value of the wrong type, or a config file that cannot be loaded."""
 
 
-def load_config_file(path: str | Path) -> Any:
-    """Import an experiment file and return its ``get_config()``."""
+def import_config_module(path: str | Path) -> types.ModuleType:
+    """Import a config file (under ``configs/``, not a package) as a fresh module."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
@@ -33,6 +33,12 @@ def load_config_file(path: str | Path) -> Any:
         raise ConfigError(f"cannot import config file {str(path)!r}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def load_config_file(path: str | Path) -> Any:
+    """Import an experiment file and return its ``get_config()``."""
+    module = import_config_module(path)
     if not hasattr(module, "get_config"):
         raise ConfigError(f"config file {str(path)!r} defines no get_config()")
     cfg = module.get_config()

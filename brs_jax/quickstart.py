@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import importlib.util
 import json
 import os
 import sys
@@ -73,10 +72,7 @@ def load_job(path: str | Path, overrides: Sequence[str] = ()) -> tuple[JobConfig
     job_over = [o[len(JOB_PREFIX) :] for o in overrides if o.startswith(JOB_PREFIX)]
     exp_over = [o for o in overrides if not o.startswith(JOB_PREFIX)]
     experiment = load_experiment(path, exp_over)
-    spec = importlib.util.spec_from_file_location(f"brs_jax_job_{path.stem}", path)
-    assert spec is not None and spec.loader is not None  # load_experiment imported it already
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = config_lib.import_config_module(path)  # load_experiment checked that it imports
     job = module.get_job() if hasattr(module, "get_job") else JobConfig()
     if not isinstance(job, JobConfig):
         raise config_lib.ConfigError(
