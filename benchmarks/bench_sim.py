@@ -6,6 +6,8 @@ Prints one JSON line:
   native_steps_per_s       physics steps/s of ``mujoco.rollout`` (2 threads, batch 256)
   ratio_mjx_to_native      mjx_steps_per_s at the largest batch / native_steps_per_s
   pointcloud_ms_per_env    the point-cloud observation (ray casting + crop), per environment
+  mjx_floor_steps_per_s    the largest batch again with contacts off / every constraint off: the bound
+                           that contact and solver tuning cannot beat (``--skip-floors`` to leave out)
 plus the task, the physics settings and the machine's load. Every number is a median over repeats after a
 warm-up; compiles are excluded (and reported). The physics-only loops hold the controls of a reset state
 (robot standing, box on the floor), so the contact set is the task's resting one.
@@ -16,6 +18,7 @@ warm-up; compiles are excluded (and reported). The physics-only loops hold the c
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -97,6 +100,26 @@ def _hold_parts(state) -> dict[str, jax.Array]:
     }  # fmt: skip
 
 
+def bench_floor(env, batch: int, steps: int, repeats: int, disable: int) -> float:
+    """Physics steps/s of ``bench_physics`` with parts of the pipeline switched off (``mjtDisableBit``):
+    what MJX costs here without contacts, or without any constraint, i.e. the bound that tuning contacts
+    and the solver cannot beat. Uses the task's base model (no per-episode sizes) and the reset poses."""
+    mj = copy.deepcopy(env.mj_model)
+    mj.opt.disableflags |= disable
+    m = mjx.put_model(mj)
+    blank = mjx.make_data(m)  # constraint arrays sized for the reduced model
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
+    ctrl = jax.vmap(lambda s: _hold_ctrl(env, s))(states)
+    data = jax.vmap(lambda q, v, c: blank.replace(qpos=q, qvel=v, ctrl=c))(
+        states.data.qpos, states.data.qvel, ctrl
+    )
+    fn = jax.jit(
+        jax.vmap(lambda d: jax.lax.scan(lambda x, _: (mjx.step(m, x), None), d, None, length=steps)[0])
+    )
+    data = jax.block_until_ready(fn(data))
+    return batch * steps / _median_time(lambda: fn(data), repeats)
+
+
 def bench_native(env, batch: int, steps: int, repeats: int, threads: int) -> float:
     """Physics steps/s of ``mujoco.rollout`` on the same MJCF and the same initial states."""
     states = jax.device_get(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch)))
@@ -141,6 +164,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="threads of the native rollout")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats (median reported)")
     p.add_argument("--skip-control", action="store_true", help="do not time Env.step (saves its compiles)")
+    p.add_argument(
+        "--skip-floors",
+        action="store_true",
+        help="do not time the largest batch without contacts / without constraints (two extra compiles)",
+    )
     p.add_argument("overrides", nargs="*", help="task config overrides, e.g. physics.timestep=0.01")
     args = p.parse_args()
     enable_compilation_cache()
@@ -155,6 +183,11 @@ def main() -> None:
         if not args.skip_control:
             control[b], compile_s[f"control_{b}"] = bench_control(env, b, args.control_steps, args.repeats)
     native = bench_native(env, args.native_batch, args.native_steps, args.repeats, args.threads)
+    floors = {}
+    if not args.skip_floors:
+        dsbl = mujoco.mjtDisableBit
+        for name, flag in (("no_contacts", dsbl.mjDSBL_CONTACT), ("no_constraints", dsbl.mjDSBL_CONSTRAINT)):
+            floors[name] = bench_floor(env, max(batches), args.physics_steps, args.repeats, int(flag))
     pc_ms = bench_pointcloud(env, 16, args.repeats) if args.task == "put_box_on_shelf" else None
     out = {
         "bench": "sim",
@@ -166,6 +199,9 @@ def main() -> None:
         "mjx_control_steps_per_s": {str(b): round(v, 2) for b, v in control.items()},
         "native_steps_per_s": round(native, 1),
         "ratio_mjx_to_native": round(physics[max(batches)] / native, 3),
+        # Bounds at the largest batch: MJX with contacts off / with every constraint off (diagnostic).
+        "mjx_floor_steps_per_s": {k: round(v, 1) for k, v in floors.items()},
+        "ratio_floor_to_native": {k: round(v / native, 3) for k, v in floors.items()},
         "pointcloud_ms_per_env": None if pc_ms is None else round(pc_ms, 3),
         "pointcloud_rays": env.config.pointcloud.num_rays if pc_ms is not None else None,
         "compile_s": {k: round(v, 1) for k, v in compile_s.items()},

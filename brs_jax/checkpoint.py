@@ -95,19 +95,20 @@ class CheckpointStore:
         self.directory = checkpoint_dir(workdir)
         if read_only and not self.directory.is_dir():
             raise CheckpointError(f"{self.directory} does not exist: no checkpoints in workdir {workdir!s}")
-        policy = ocp.checkpoint_managers.AnyPreservationPolicy(
-            [
-                ocp.checkpoint_managers.LatestN(n=keep),
+        self._track_best = keep_best > 0
+        policies = [ocp.checkpoint_managers.LatestN(n=keep)]
+        if keep_best > 0:  # without best tracking orbax would log a "tracked_metric" warning every save
+            policies.append(
                 ocp.checkpoint_managers.BestN(
                     get_metric_fn=_best_metric,
                     reverse=True,
                     n=keep_best,
                     keep_checkpoints_without_metrics=False,
-                ),
-            ]
-        )
+                )
+            )
+        policy = ocp.checkpoint_managers.AnyPreservationPolicy(policies)
         options = ocp.CheckpointManagerOptions(
-            best_fn=_best_metric,
+            best_fn=_best_metric if keep_best > 0 else None,
             best_mode="min",
             preservation_policy=None if read_only else policy,
             enable_async_checkpointing=async_save,
@@ -125,8 +126,9 @@ class CheckpointStore:
         return self._mngr.latest_step()
 
     def best_step(self) -> int | None:
-        """The step with the lowest ``val/l1`` among those that ran validation (None if none did)."""
-        return self._mngr.best_step()
+        """The step with the lowest ``val/l1`` among those that ran validation (None if none did, or if
+        this store was opened with ``keep_best=0``)."""
+        return self._mngr.best_step() if self._track_best else None
 
     def has_item(self, step: int, name: str) -> bool:
         return (self.directory / str(step) / name).is_dir()

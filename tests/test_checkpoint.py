@@ -158,3 +158,15 @@ def test_export_picks_ema_by_default_and_the_requested_step(tmp_path, rng):
     assert load_bundle(tmp_path / "best").meta["step"] == 2  # lowest val/l1
     with pytest.raises(CheckpointError, match="available steps"):
         checkpoint.export_bundle(tmp_path / "run", tmp_path / "x", step=7)
+
+
+def test_store_without_best_tracking_keeps_latest_and_logs_no_metric_warning(tmp_path, caplog):
+    store = CheckpointStore(tmp_path, keep=2, keep_best=0, async_save=False)
+    params, _ = _tree(np.random.default_rng(0))
+    with caplog.at_level("WARNING"):
+        for step in (1, 2, 3):
+            store.save(step, {"params": params}, {"config": {"step": step}})
+    store.close()
+    assert not [r for r in caplog.records if "tracked_metric" in r.getMessage()]
+    assert store.all_steps() == [2, 3]
+    assert store.best_step() is None

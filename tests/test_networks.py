@@ -295,3 +295,28 @@ def test_released_and_paper_configs():
     unet = fx.fast_jit(lambda p, x, t, c: networks.unet_apply(small_paper, p, x, t, c))
     eps = unet(params["heads"]["torso"], x, jnp.array([1, 2, 3]), jnp.ones((3, 32 + 24)))
     assert eps.shape == x.shape
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+@pytest.mark.parametrize(
+    ("k", "stride", "padding"), [(5, 1, None), (3, 2, (1, 1)), (4, 1, None), (1, 1, None)]
+)
+def test_conv1d_equals_a_direct_convolution(batch, k, stride, padding):
+    rng = np.random.default_rng(k * 10 + stride)
+    x = rng.normal(size=(batch, 8, 6)).astype(np.float32)
+    p = {
+        "kernel": rng.normal(size=(k, 6, 5)).astype(np.float32),
+        "bias": rng.normal(size=5).astype(np.float32),
+    }
+    left, right = ((k - 1) // 2, k // 2) if padding is None else padding
+    xp = np.pad(x.astype(np.float64), ((0, 0), (left, right), (0, 0)))
+    l_out = (8 + left + right - k) // stride + 1
+    want = (
+        np.stack(
+            [np.einsum("nkc,kco->no", xp[:, l * stride : l * stride + k], p["kernel"]) for l in range(l_out)],
+            axis=1,
+        )
+        + p["bias"]
+    )
+    got = networks._conv1d(jax.tree.map(jnp.asarray, p), jnp.asarray(x), stride=stride, padding=padding)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
