@@ -49,15 +49,29 @@ def _median_time(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def bench_physics(env, batch: int, steps: int, repeats: int) -> tuple[float, float]:
-    """Physics steps/s of ``batch`` environments stepping ``steps`` times in one jitted scan."""
+def bench_physics(env, batch: int, steps: int, repeats: int, disable: int = 0) -> tuple[float, float]:
+    """Physics steps/s of ``batch`` environments stepping ``steps`` times in one jitted scan.
+
+    ``disable`` (``mjtDisableBit`` flags) switches parts of the pipeline off — contacts, or every
+    constraint — to measure the bound that tuning contacts and the solver cannot beat; that run uses the
+    task's base model (no per-episode sizes) and data sized for the reduced model.
+    """
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
     ctrl = jax.vmap(lambda s: _hold_ctrl(env, s))(states)
-    data = states.data.replace(ctrl=ctrl)
     tasks = states.info["task"]
+    if disable:
+        mj = copy.deepcopy(env.mj_model)
+        mj.opt.disableflags |= disable
+        reduced = mjx.put_model(mj)
+        blank = mjx.make_data(reduced)  # constraint arrays sized for the reduced model
+        data = jax.vmap(lambda q, v, c: blank.replace(qpos=q, qvel=v, ctrl=c))(
+            states.data.qpos, states.data.qvel, ctrl
+        )
+    else:
+        data = states.data.replace(ctrl=ctrl)
 
     def one(d, task):
-        m = env.episode_model(task)
+        m = reduced if disable else env.episode_model(task)
         return jax.lax.scan(lambda x, _: (mjx.step(m, x), None), d, None, length=steps)[0]
 
     fn = jax.jit(jax.vmap(one))
@@ -98,26 +112,6 @@ def _hold_parts(state) -> dict[str, jax.Array]:
         "mobile_base": jnp.zeros(3), "torso": o["qpos/torso"], "left_arm": o["qpos/left_arm"],
         "left_gripper": o["qpos/left_gripper"], "right_arm": o["qpos/right_arm"], "right_gripper": o["qpos/right_gripper"],
     }  # fmt: skip
-
-
-def bench_floor(env, batch: int, steps: int, repeats: int, disable: int) -> float:
-    """Physics steps/s of ``bench_physics`` with parts of the pipeline switched off (``mjtDisableBit``):
-    what MJX costs here without contacts, or without any constraint, i.e. the bound that tuning contacts
-    and the solver cannot beat. Uses the task's base model (no per-episode sizes) and the reset poses."""
-    mj = copy.deepcopy(env.mj_model)
-    mj.opt.disableflags |= disable
-    m = mjx.put_model(mj)
-    blank = mjx.make_data(m)  # constraint arrays sized for the reduced model
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
-    ctrl = jax.vmap(lambda s: _hold_ctrl(env, s))(states)
-    data = jax.vmap(lambda q, v, c: blank.replace(qpos=q, qvel=v, ctrl=c))(
-        states.data.qpos, states.data.qvel, ctrl
-    )
-    fn = jax.jit(
-        jax.vmap(lambda d: jax.lax.scan(lambda x, _: (mjx.step(m, x), None), d, None, length=steps)[0])
-    )
-    data = jax.block_until_ready(fn(data))
-    return batch * steps / _median_time(lambda: fn(data), repeats)
 
 
 def bench_native(env, batch: int, steps: int, repeats: int, threads: int) -> float:
@@ -187,7 +181,7 @@ def main() -> None:
     if not args.skip_floors:
         dsbl = mujoco.mjtDisableBit
         for name, flag in (("no_contacts", dsbl.mjDSBL_CONTACT), ("no_constraints", dsbl.mjDSBL_CONSTRAINT)):
-            floors[name] = bench_floor(env, max(batches), args.physics_steps, args.repeats, int(flag))
+            floors[name], _ = bench_physics(env, max(batches), args.physics_steps, args.repeats, int(flag))
     pc_ms = bench_pointcloud(env, 16, args.repeats) if args.task == "put_box_on_shelf" else None
     out = {
         "bench": "sim",

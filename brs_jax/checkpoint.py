@@ -97,7 +97,7 @@ class CheckpointStore:
             raise CheckpointError(f"{self.directory} does not exist: no checkpoints in workdir {workdir!s}")
         self._track_best = keep_best > 0
         policies = [ocp.checkpoint_managers.LatestN(n=keep)]
-        if keep_best > 0:  # without best tracking orbax would log a "tracked_metric" warning every save
+        if self._track_best:  # without best tracking orbax would log a "tracked_metric" warning every save
             policies.append(
                 ocp.checkpoint_managers.BestN(
                     get_metric_fn=_best_metric,
@@ -108,7 +108,7 @@ class CheckpointStore:
             )
         policy = ocp.checkpoint_managers.AnyPreservationPolicy(policies)
         options = ocp.CheckpointManagerOptions(
-            best_fn=_best_metric if keep_best > 0 else None,
+            best_fn=_best_metric if self._track_best else None,
             best_mode="min",
             preservation_policy=None if read_only else policy,
             enable_async_checkpointing=async_save,
