@@ -2,8 +2,11 @@
 
 Inference (batch 1, 4096 points, T_o 2, DDIM 16): the realistic server path, ``diffusion.infer_step``:
 encode only the newest observation, reuse the previous step's cached tokens, run the GPT and the 3 × 16
-UNet steps, all in one compiled program. Also timed: the full-window ``sample`` (both steps encoded, what
-a cache-less server pays), ``encode_step`` alone and the sampler from tokens alone.
+UNet steps, all in one compiled program, with the params the server and ``Policy`` use
+(``diffusion.prepare_inference``: the sampler's parameter-only constants computed once per checkpoint;
+``infer_unprepared_p50_ms`` is the same call with the plain params). Also timed: the full-window
+``sample`` (both steps encoded, what a cache-less server pays), ``encode_step`` alone and the sampler from
+tokens alone.
 
 Training (batch 64, 4096 points): loss + gradient + optax AdamW update (the reference's weight-decay mask
 and global-norm clipping), jitted, with the PointNet's sparse (argmax) backward and with plain autodiff.
@@ -63,21 +66,24 @@ def timings_ms(fn, n: int, warmup: int) -> np.ndarray:
     return np.asarray(out)
 
 
-def bench_inference(cfg: networks.ModelConfig, params: dict, n: int) -> dict:
+def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict:
+    # As the server and Policy do: the sampler's parameter-only constants computed once per checkpoint.
+    params = jax.block_until_ready(diffusion.prepare_inference(cfg, raw_params))
     obs = networks.fake_obs(cfg, 1, jax.random.PRNGKey(1))
     frame0 = {k: v[:, 0] for k, v in obs.items()}
     frame1 = {k: v[:, 1] for k, v in obs.items()}
     history = jax.block_until_ready(diffusion.encode_step(cfg, params, frame0)[:, None])
     keys = iter(jax.random.split(jax.random.PRNGKey(2), 10 * n + 100))
 
-    def server_step() -> None:
-        actions, _ = diffusion.infer_step(cfg, params, history, frame1, next(keys))
+    def server_step(p: dict = params) -> None:
+        actions, _ = diffusion.infer_step(cfg, p, history, frame1, next(keys))
         jax.block_until_ready(actions)
 
     t = time.perf_counter()
     server_step()
     log(f"infer_step compiled in {time.perf_counter() - t:.1f} s")
     infer = timings_ms(server_step, n, warmup=5)
+    unprepared = timings_ms(lambda: server_step(raw_params), max(n // 2, 10), 3)
     tokens = jax.block_until_ready(networks.tokenize(cfg, params, obs))
     full = timings_ms(
         lambda: jax.block_until_ready(diffusion.sample(cfg, params, obs, next(keys))), max(n // 2, 10), 3
@@ -94,6 +100,7 @@ def bench_inference(cfg: networks.ModelConfig, params: dict, n: int) -> dict:
         "infer_p50_ms": float(np.median(infer)),
         "infer_p90_ms": float(np.percentile(infer, 90)),
         "infer_calls": int(n),
+        "infer_unprepared_p50_ms": float(np.median(unprepared)),
         "infer_full_window_p50_ms": float(np.median(full)),
         "encode_step_p50_ms": float(np.median(enc)),
         "sample_from_tokens_p50_ms": float(np.median(dec)),

@@ -41,11 +41,12 @@ from brs_jax.networks import (
     Params,
     condition,
     encode,
+    film_parts,
+    films_from_parts,
     global_cond,
     tokenize,
     unet_apply,
     unet_body,
-    unet_films,
     unet_time_features,
 )
 
@@ -233,16 +234,39 @@ def loss(
 # --- sampling ------------------------------------------------------------------------------------------
 
 
+SAMPLER_CONSTANTS = "sampler_constants"  # the params key of prepare_inference's precomputed sampler parts
+
+
+def sampler_constants(cfg: ModelConfig, params: Params) -> Params:
+    """The sampler's parameter-only parts: per head, ``networks.film_parts`` at the S DDIM timesteps (the
+    timestep MLP and the timestep half of every FiLM, (S, 1, 2C), and the FiLM kernels' condition rows)."""
+    ts = jnp.asarray(ddim_timesteps(cfg.num_train_timesteps, cfg.num_inference_steps), jnp.float32)
+    out = {}
+    for name, _ in cfg.head_parts:
+        p = params["heads"][name]
+        out[name] = film_parts(p, unet_time_features(cfg, p, ts)[:, None, :])
+    return out
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def prepare_inference(cfg: ModelConfig, params: Params) -> Params:
+    """``params`` plus their :func:`sampler_constants` under ``SAMPLER_CONSTANTS``, for a server or robot
+    process that samples many times from one checkpoint: the samplers then skip that work (−1.3 ms of a
+    ~21 ms batch-1 ``infer_step`` on the 2-core CPU). Same actions as the plain params (the same
+    functions compute the constants, only earlier). Training never sees the extra key."""
+    return {**params, SAMPLER_CONSTANTS: sampler_constants(cfg, params)}
+
+
 def denoise(cfg: ModelConfig, params: Params, cond: jax.Array, noise: dict[str, jax.Array]) -> jax.Array:
     """The autoregressive DDIM sampler from conditioning vectors (N, E) and initial noise per part
-    (N, T_a, A_p): each part runs all DDIM steps in one ``lax.scan``; returns (N, T_a, 21)."""
-    ts = jnp.asarray(ddim_timesteps(cfg.num_train_timesteps, cfg.num_inference_steps), jnp.float32)
+    (N, T_a, A_p): each part runs all DDIM steps in one ``lax.scan``; returns (N, T_a, 21). Uses the
+    precomputed constants of :func:`prepare_inference` when ``params`` carry them."""
     coefs = jnp.asarray(ddim_coefficients(cfg.num_train_timesteps, cfg.num_inference_steps))
+    constants = params.get(SAMPLER_CONSTANTS) or sampler_constants(cfg, params)
     upstream: list[jax.Array] = []
     for name, _ in cfg.head_parts:
         p = params["heads"][name]
-        gc = global_cond(cond, upstream)
-        films = unet_films(p, unet_time_features(cfg, p, ts)[:, None, :], gc[None])  # leaves (S, N, 2C)
+        films = films_from_parts(constants[name], global_cond(cond, upstream)[None])  # leaves (S, N, 2C)
 
         def step(x: jax.Array, xs: tuple, p: Params = p) -> tuple[jax.Array, None]:
             film, coef = xs
@@ -260,7 +284,7 @@ def _noise(cfg: ModelConfig, key: jax.Array, batch: int, steps_back: int) -> dic
 
 
 def _sample_newest(cfg: ModelConfig, params: Params, tokens: jax.Array, key: jax.Array) -> jax.Array:
-    cond = condition(cfg, params, tokens)[:, -1]
+    cond = condition(cfg, params, tokens, newest_only=True)[:, 0]
     return denoise(cfg, params, cond, _noise(cfg, key, cond.shape[0], 0))
 
 

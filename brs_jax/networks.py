@@ -258,39 +258,23 @@ def mish(x: jax.Array) -> jax.Array:
     return jnp.where(x > 20.0, x, x * t / (t + 2.0))
 
 
-@functools.cache
-def _taps(length: int, k: int, stride: int, pad: tuple[int, int], transpose: bool) -> np.ndarray:
-    """0/1 tensor (L_out, L_in, k): tap i of output position l reads input position m.
+def _conv(p: Params, xp: jax.Array, l_out: int, stride: int, reverse_taps: bool = False) -> jax.Array:
+    """Conv of an already padded (N, L_p, C_in) input: tap i of output l reads row l·stride + i (row
+    l + k − 1 − i with ``reverse_taps``), kernel (k, in, out).
 
-    conv: m = l·stride + i − pad_left. ConvTranspose1d (torch): l = m·stride + i − pad, so no kernel flip.
+    im2col from k strided static slices, then one matmul. Measured on the 2-core CPU (2026-12-13,
+    interleaved A/B): at batch 1 a length-4 128→128 conv takes 9.9 µs this way against 12.4 µs with a 0/1
+    "taps" product (an extra tiny dot and a transpose per conv); the batch-1 sampler −2 ms; the batch-32
+    training gradient 263 vs 287 ms (compile +1.4 s).
     """
-    left, right = pad
-    if transpose:
-        l_out = (length - 1) * stride - left - right + k
-    else:
-        l_out = (length + left + right - k) // stride + 1
-    taps = np.zeros((l_out, length, k), np.float32)
-    for l in range(l_out):
-        for i in range(k):
-            if transpose:
-                for m in range(length):
-                    if m * stride + i - left == l:
-                        taps[l, m, i] = 1.0
-            elif 0 <= (m := l * stride + i - left) < length:
-                taps[l, m, i] = 1.0
-    return taps
-
-
-def _conv(p: Params, x: jax.Array, taps: np.ndarray) -> jax.Array:
     k, c_in, c_out = p["kernel"].shape
-    if k == 1 and taps.shape[0] == taps.shape[1]:  # pointwise conv: no im2col needed
-        return x @ p["kernel"][0] + p["bias"]
-    # im2col as a product with the constant 0/1 taps (exact: one non-zero term per entry), then one matmul.
-    # On XLA:CPU this compiles ~4× faster than slice+concat im2col and runs as fast (faster backward); both
-    # beat conv_general_dilated by 6-25× at these shapes (length 8, batch 1 … 128). (A single matmul with
-    # all taps' weights followed by shifted adds launches fewer kernels but is 2× slower at batch 128.)
-    cols = jnp.einsum("lmk,nmc->nlkc", taps, x).reshape(x.shape[0], taps.shape[0], k * c_in)
-    return cols @ p["kernel"].reshape(k * c_in, c_out) + p["bias"]
+    if k == 1 and stride == 1 and xp.shape[1] == l_out:  # pointwise conv: no im2col needed
+        return xp @ p["kernel"][0] + p["bias"]
+    end = (l_out - 1) * stride + 1
+    starts = [k - 1 - i if reverse_taps else i for i in range(k)]
+    # stack + reshape, not a channel concat: XLA fuses it into one loop instead of a kernel per slice.
+    cols = jnp.stack([xp[:, s : s + end : stride] for s in starts], axis=2)
+    return cols.reshape(xp.shape[0], l_out, k * c_in) @ p["kernel"].reshape(k * c_in, c_out) + p["bias"]
 
 
 def _conv1d(p: Params, x: jax.Array, stride: int = 1, padding: tuple[int, int] | None = None) -> jax.Array:
@@ -298,15 +282,22 @@ def _conv1d(p: Params, x: jax.Array, stride: int = 1, padding: tuple[int, int] |
     (k−1)//2 left, k//2 right — torch's k//2 on both sides for the reference's odd kernels (even kernels are
     the cleaner extension; torch's padding would lengthen the sequence)."""
     k = p["kernel"].shape[0]
-    pad = ((k - 1) // 2, k // 2) if padding is None else padding
-    return _conv(p, x, _taps(x.shape[1], k, stride, pad, transpose=False))
+    left, right = ((k - 1) // 2, k // 2) if padding is None else padding
+    l_out = (x.shape[1] + left + right - k) // stride + 1
+    return _conv(p, jnp.pad(x, ((0, 0), (left, right), (0, 0))), l_out, stride)
 
 
 def _conv_transpose1d(p: Params, x: jax.Array, stride: int = 2, padding: int = 1) -> jax.Array:
     """torch ConvTranspose1d(k, stride, padding): output length (L − 1)·stride − 2p + k (2L here).
-    The kernel is stored (k, in, out), i.e. the torch weight (in, out, k) with k moved first."""
+    The kernel is stored (k, in, out), i.e. the torch weight (in, out, k) with k moved first.
+
+    out[l] = Σ_i x_d[l + p − i]·W_i over the input dilated by ``stride`` (zeros between rows); padded by
+    k − 1 − p on both sides, tap i reads row l + k − 1 − i, so no kernel flip is materialised.
+    """
     k = p["kernel"].shape[0]
-    return _conv(p, x, _taps(x.shape[1], k, stride, (padding, padding), transpose=True))
+    edge = k - 1 - padding  # negative padding crops, as torch does for padding > k − 1
+    dilated = jax.lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), (edge, edge, stride - 1), (0, 0, 0)))
+    return _conv(p, dilated, (x.shape[1] - 1) * stride - 2 * padding + k, 1, reverse_taps=True)
 
 
 def _group_norm(p: Params, x: jax.Array, groups: int, eps: float = 1e-5) -> jax.Array:
@@ -405,31 +396,37 @@ def gpt_apply(
     *,
     key: jax.Array | None = None,
     return_attention: bool = False,
+    out_rows: int | None = None,
 ) -> jax.Array | tuple[jax.Array, list[jax.Array]]:
     """The post-LN GPT: (B, L, E) → (B, L, E); dropout (p = cfg.dropout at 4 sites) only when ``key``.
 
-    No final LayerNorm (GPT-1). With ``return_attention`` also the (B, H, L, L) probabilities per layer.
+    No final LayerNorm (GPT-1). With ``return_attention`` also the (B, H, L', L) probabilities per layer.
+    ``out_rows`` keeps only the last rows: the final layer then computes those queries only (every earlier
+    layer still runs on all positions, which the last one attends to), e.g. 1 for the newest readout.
     """
     b, length, e = x.shape
     heads, hd, rate = cfg.n_head, e // cfg.n_head, cfg.dropout
+    rows = [length] * cfg.n_layer
+    if out_rows is not None:
+        rows[-1] = out_rows
     # Dropout sites: embedding; per layer attention probabilities, attention output, MLP output.
-    site_shapes = [(b, length, e)] + [
-        (b, heads, length, length),
-        (b, length, e),
-        (b, length, e),
-    ] * cfg.n_layer
+    site_shapes = [(b, length, e)]
+    for r in rows:
+        site_shapes += [(b, heads, r, length), (b, r, e), (b, r, e)]
     keeps = iter(_dropout_keeps(key, site_shapes, rate))
     h = _dropout(x + params["pos_embed"][pos_ids], next(keeps), rate)
     neg = jnp.finfo(jnp.float32).min
     probs_all = []
-    for i in range(cfg.n_layer):
+    for i, r in enumerate(rows):
         p = params[f"block_{i}"]
         q, k, v = jnp.split(dense(p["attn_qkv"], h), 3, axis=-1)
-        q, k, v = (z.reshape(b, length, heads, hd) for z in (q, k, v))
+        h, q = h[:, length - r :], q[:, length - r :]
+        q = q.reshape(b, r, heads, hd)
+        k, v = (z.reshape(b, length, heads, hd) for z in (k, v))
         s = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hd)
-        probs = jax.nn.softmax(jnp.where(allowed, s, neg), axis=-1)
+        probs = jax.nn.softmax(jnp.where(allowed[length - r :], s, neg), axis=-1)
         probs_all.append(probs)
-        a = jnp.einsum("bhqk,bkhd->bqhd", _dropout(probs, next(keeps), rate), v).reshape(b, length, e)
+        a = jnp.einsum("bhqk,bkhd->bqhd", _dropout(probs, next(keeps), rate), v).reshape(b, r, e)
         a = _dropout(dense(p["attn_out"], a), next(keeps), rate)
         n = _layer_norm(p["ln_1"], h + a)
         m = gelu(dense(p["mlp_fc"], n)) * dense(p["mlp_gate"], n)
@@ -522,20 +519,33 @@ def _res_blocks(params: Params) -> list[tuple[str, str]]:
     return out
 
 
-def unet_films(params: Params, time_features: jax.Array, cond: jax.Array) -> Params:
-    """FiLM (scale | bias) of every residual block: Linear(Mish(concat[temb, cond])).
+def film_parts(params: Params, time_features: jax.Array) -> Params:
+    """Per residual block ``{"t": temb·W_t + b, "w": W_c}``: FiLM = Linear(Mish(concat[temb, cond])) splits,
+    Mish acting elementwise, into a timestep part and the kernel rows of the condition part.
 
-    Mish acts elementwise, so the Linear splits into a timestep part and a condition part. Both broadcast:
-    the sampler passes (S, 1, dsed) and (1, N, G) to get all S DDIM steps' FiLMs in one batched product.
+    Both depend on the parameters only (and the timesteps), so the sampler can compute them once per
+    checkpoint (``diffusion.prepare_inference``) instead of once per call.
     """
     dsed = time_features.shape[-1]
-    mc = mish(cond)
-    films: Params = {}
+    parts: Params = {}
     for level, block in _res_blocks(params):
         f = params[level][block]["film"]
         w = f["kernel"]
-        films.setdefault(level, {})[block] = time_features @ w[:dsed] + mc @ w[dsed:] + f["bias"]
-    return films
+        parts.setdefault(level, {})[block] = {"t": time_features @ w[:dsed] + f["bias"], "w": w[dsed:]}
+    return parts
+
+
+def films_from_parts(parts: Params, cond: jax.Array) -> Params:
+    """FiLM (scale | bias) of every residual block from :func:`film_parts` and the condition. Both
+    broadcast: the sampler passes timestep parts (S, 1, 2C) and cond (1, N, G) to get all S DDIM steps'
+    FiLMs (S, N, 2C) at once."""
+    mc = mish(cond)
+    return {level: {b: d["t"] + mc @ d["w"] for b, d in blocks.items()} for level, blocks in parts.items()}
+
+
+def unet_films(params: Params, time_features: jax.Array, cond: jax.Array) -> Params:
+    """FiLM (scale | bias) of every residual block: Linear(Mish(concat[temb, cond]))."""
+    return films_from_parts(film_parts(params, time_features), cond)
 
 
 def _res_apply(p: Params, x: jax.Array, film: jax.Array, groups: int) -> jax.Array:
@@ -655,13 +665,19 @@ def tokenize(cfg: ModelConfig, params: Params, obs: dict[str, jax.Array]) -> jax
 
 
 def condition(
-    cfg: ModelConfig, params: Params, tokens: jax.Array, *, key: jax.Array | None = None
+    cfg: ModelConfig,
+    params: Params,
+    tokens: jax.Array,
+    *,
+    key: jax.Array | None = None,
+    newest_only: bool = False,
 ) -> jax.Array:
     """Observation tokens (B, T, F, E) → conditioning vectors (B, T_c, E).
 
     attention: the GPT readouts of every step (T_c = T); the readout input is a constant zero vector, so
     it carries only its position embedding. concat_mlp: one vector for the newest step (T_c = 1) from the
-    fusion MLP on the whole window. ``key`` enables dropout (training).
+    fusion MLP on the whole window. ``key`` enables dropout (training). ``newest_only``: just the newest
+    step's vector (B, 1, E), what the sampler needs (the GPT's last layer then runs one query).
     """
     b, t, f, e = tokens.shape
     if cfg.obs_fusion == "concat_mlp":
@@ -674,6 +690,8 @@ def condition(
         )
     seq = jnp.concatenate([tokens, jnp.zeros((b, t, 1, e), tokens.dtype)], axis=2).reshape(b, t * (f + 1), e)
     pos, allowed = readout_layout(cfg, t)
+    if newest_only:  # the newest readout is the sequence's last token
+        return gpt_apply(cfg, params["transformer"], seq, pos, allowed, key=key, out_rows=1)
     out = gpt_apply(cfg, params["transformer"], seq, pos, allowed, key=key)
     return out.reshape(b, t, f + 1, e)[:, :, f]
 

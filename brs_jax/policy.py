@@ -302,6 +302,7 @@ class Policy:
     ) -> None:
         self.bundle = bundle
         self.core = PolicyCore.from_bundle(bundle, downsample)
+        self._params = diffusion.prepare_inference(bundle.model_config, bundle.params)
         self.spec = self.core.obs_spec(max_points)
         self.point_buckets = self.core.point_buckets(self.spec.max_points)
         self._normalize = _jitted(self.core, "normalize")
@@ -334,12 +335,12 @@ class Policy:
     def observe(self, raw_obs: Mapping[str, Any], key: Any = None) -> None:
         """Push an observation into the history without sampling (the reference's first read)."""
         obs, _ = self._prepare(raw_obs, key)
-        self._state = self._observe(self.bundle.params, self._state, obs)
+        self._state = self._observe(self._params, self._state, obs)
 
     def step(self, raw_obs: Mapping[str, Any], key: Any = None) -> ActionChunk:
         """Push an observation and sample: the numpy chunk, normalised (T_a, 21) and raw parts (T_a, d)."""
         obs, keys = self._prepare(raw_obs, key)
-        chunk, self._state = self._act(self.bundle.params, self._state, obs, keys)
+        chunk, self._state = self._act(self._params, self._state, obs, keys)
         chunk = jax.device_get(chunk)
         return ActionChunk(
             np.asarray(chunk.normalized[0]), {k: np.asarray(v[0]) for k, v in chunk.parts.items()}

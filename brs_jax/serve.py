@@ -43,7 +43,7 @@ import numpy as np
 
 import brs_jax
 from brs_jax import config as config_lib
-from brs_jax import layout, protocol
+from brs_jax import diffusion, layout, protocol
 from brs_jax.checkpoint import Bundle
 from brs_jax.policy import PolicyCore, PolicyState, batch_observations, bucket_for, cloud_bucket
 
@@ -114,7 +114,8 @@ class Engine:
         downsample: str = "fps",
     ) -> None:
         self.bundle = bundle
-        self.params = bundle.params
+        # Sampler constants computed once per checkpoint (diffusion.prepare_inference), not per request.
+        self.params = diffusion.prepare_inference(bundle.model_config, bundle.params)
         self.core = PolicyCore.from_bundle(bundle, downsample)  # type: ignore[arg-type]
         self.spec = self.core.obs_spec(max_points)
         self.batch_buckets = tuple(batch_buckets)

@@ -91,6 +91,10 @@ def test_transformer_is_causal_and_readouts_are_passive(default_params):
     assert float(jnp.abs(base[:, 3:] - later[:, 3:]).min()) > 0
     readout_in = gpt(p, x.at[:, 2].add(5.0).at[:, 5].add(-3.0))  # readout inputs influence nothing else
     np.testing.assert_array_equal(base[:, [0, 1, 3, 4]], readout_in[:, [0, 1, 3, 4]])
+    # The sampler's path runs the last layer for the newest readout only: the same row.
+    last = fx.fast_jit(lambda p, x: networks.gpt_apply(cfg, p, x, pos, allowed, out_rows=1))(p, x)
+    assert last.shape == (2, 1, 256)
+    np.testing.assert_allclose(last[:, 0], base[:, -1], rtol=1e-6, atol=1e-6)
 
 
 def test_encoded_readout_of_an_earlier_step_ignores_later_observations(default_params):
@@ -319,4 +323,26 @@ def test_conv1d_equals_a_direct_convolution(batch, k, stride, padding):
         + p["bias"]
     )
     got = networks._conv1d(jax.tree.map(jnp.asarray, p), jnp.asarray(x), stride=stride, padding=padding)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+@pytest.mark.parametrize(("k", "stride", "padding"), [(4, 2, 1), (3, 2, 1), (4, 2, 0), (5, 3, 2)])
+def test_conv_transpose1d_equals_the_scatter_definition(batch, k, stride, padding):
+    # torch ConvTranspose1d: input row m adds x[m]·W_i to output row m·stride + i − padding (if in range).
+    rng = np.random.default_rng(k * 100 + stride * 10 + padding)
+    x = rng.normal(size=(batch, 4, 6)).astype(np.float32)
+    p = {
+        "kernel": rng.normal(size=(k, 6, 5)).astype(np.float32),
+        "bias": rng.normal(size=5).astype(np.float32),
+    }
+    l_out = (4 - 1) * stride - 2 * padding + k
+    want = np.broadcast_to(p["bias"].astype(np.float64), (batch, l_out, 5)).copy()
+    for m in range(4):
+        for i in range(k):
+            if 0 <= (row := m * stride + i - padding) < l_out:
+                want[:, row] += x[:, m].astype(np.float64) @ p["kernel"][i]
+    got = networks._conv_transpose1d(
+        jax.tree.map(jnp.asarray, p), jnp.asarray(x), stride=stride, padding=padding
+    )
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)

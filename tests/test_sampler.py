@@ -147,3 +147,19 @@ def test_concat_mlp_decodes_the_newest_step_with_the_same_cache_api():
     history = fx.encode_step(cfg, params, step(obs, 0))[:, None]
     cached, _ = fx.infer_step(cfg, params, history, step(obs, 1), key)
     np.testing.assert_allclose(cached, fx.sample(cfg, params, obs, key), rtol=0, atol=CHAIN_TOL)
+
+
+def test_prepared_params_carry_the_sampler_constants_and_give_the_same_actions(model):
+    params, obs = model
+    key = jax.random.PRNGKey(12)
+    prepared = diffusion.prepare_inference(CFG, params)
+    assert diffusion.SAMPLER_CONSTANTS in prepared and diffusion.SAMPLER_CONSTANTS not in params
+    history = fx.encode_step(CFG, params, step(obs, 0))[:, None]
+    plain, _ = fx.infer_step(CFG, params, history, step(obs, 1), key)
+    fast, _ = fx.infer_step(CFG, prepared, history, step(obs, 1), key)
+    np.testing.assert_allclose(fast, plain, rtol=0, atol=CHAIN_TOL)
+    # The samplers really read the constants: other timestep FiLMs give other actions.
+    consts = prepared[diffusion.SAMPLER_CONSTANTS]
+    shifted = {**prepared, diffusion.SAMPLER_CONSTANTS: jax.tree.map(lambda x: x + 0.5, consts)}
+    other, _ = fx.infer_step(CFG, shifted, history, step(obs, 1), key)
+    assert float(jnp.abs(other - plain).max()) > 1e-3
