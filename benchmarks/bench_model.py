@@ -66,6 +66,19 @@ def timings_ms(fn, n: int, warmup: int) -> np.ndarray:
     return np.asarray(out)
 
 
+def interleaved_ms(fns: dict, rounds: int = 5, warmup: int = 3) -> dict[str, np.ndarray]:
+    """``{name: (fn, calls)}`` → wall times (ms) of each, the calls split over ``rounds`` rounds that visit
+    every function in turn, so all of them see the same phases of this shared machine's speed."""
+    out: dict[str, list] = {name: [] for name in fns}
+    for fn, _ in fns.values():
+        for _ in range(warmup):
+            fn()
+    for r in range(rounds):
+        for name, (fn, calls) in fns.items():
+            out[name].extend(timings_ms(fn, calls // rounds + (r < calls % rounds), warmup=0))
+    return {name: np.asarray(v) for name, v in out.items()}
+
+
 def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict:
     # As the server and Policy do: the sampler's parameter-only constants computed once per checkpoint.
     params = jax.block_until_ready(diffusion.prepare_inference(cfg, raw_params))
@@ -73,7 +86,8 @@ def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict
     frame0 = {k: v[:, 0] for k, v in obs.items()}
     frame1 = {k: v[:, 1] for k, v in obs.items()}
     history = jax.block_until_ready(diffusion.encode_step(cfg, params, frame0)[:, None])
-    keys = iter(jax.random.split(jax.random.PRNGKey(2), 10 * n + 100))
+    # Keys split into separate arrays before timing: indexing one inside the loop is a device op per call.
+    keys = iter(list(jax.random.split(jax.random.PRNGKey(2), 10 * n + 100)))
 
     def server_step(p: dict = params) -> None:
         actions, _ = diffusion.infer_step(cfg, p, history, frame1, next(keys))
@@ -82,20 +96,20 @@ def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict
     t = time.perf_counter()
     server_step()
     log(f"infer_step compiled in {time.perf_counter() - t:.1f} s")
-    infer = timings_ms(server_step, n, warmup=5)
-    unprepared = timings_ms(lambda: server_step(raw_params), max(n // 2, 10), 3)
     tokens = jax.block_until_ready(networks.tokenize(cfg, params, obs))
-    full = timings_ms(
-        lambda: jax.block_until_ready(diffusion.sample(cfg, params, obs, next(keys))), max(n // 2, 10), 3
+    times = interleaved_ms(
+        {
+            "infer": (server_step, n),
+            "unprepared": (lambda: server_step(raw_params), max(n // 2, 10)),
+            "full": (lambda: jax.block_until_ready(diffusion.sample(cfg, params, obs, next(keys))), n // 2),
+            "enc": (lambda: jax.block_until_ready(diffusion.encode_step(cfg, params, frame1)), n // 2),
+            "dec": (
+                lambda: jax.block_until_ready(diffusion.sample_from_tokens(cfg, params, tokens, next(keys))),
+                n // 2,
+            ),
+        }
     )
-    enc = timings_ms(
-        lambda: jax.block_until_ready(diffusion.encode_step(cfg, params, frame1)), max(n // 2, 10), 3
-    )
-    dec = timings_ms(
-        lambda: jax.block_until_ready(diffusion.sample_from_tokens(cfg, params, tokens, next(keys))),
-        max(n // 2, 10),
-        3,
-    )
+    infer, unprepared, full, enc, dec = (times[k] for k in ("infer", "unprepared", "full", "enc", "dec"))
     return {
         "infer_p50_ms": float(np.median(infer)),
         "infer_p90_ms": float(np.percentile(infer, 90)),
