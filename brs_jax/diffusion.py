@@ -19,6 +19,8 @@ Entry points (``cfg`` is a static, hashable ``ModelConfig``):
     ``infer_step(cfg, params, history, obs_step, key) -> (actions, history)`` does both with a
     (B, T_o − 1, F, E) history of earlier steps' tokens. The GPT is causal, so earlier steps' tokens never
     depend on later ones, and re-running the tiny GPT on cached tokens equals encoding the whole window.
+  * ``prepare_inference(cfg, params)``: the params plus the sampler's parameter-only constants, computed
+    once per checkpoint; every sampler above accepts either.
 
 Initial noise is drawn per obs step from ``fold_in(key, steps_back)`` (0 = newest) as one (B, T_a, 21) array
 split into the parts, so ``sample``, ``sample_all_steps`` and the token-cache path give the same newest
@@ -251,9 +253,9 @@ def sampler_constants(cfg: ModelConfig, params: Params) -> Params:
 @functools.partial(jax.jit, static_argnums=0)
 def prepare_inference(cfg: ModelConfig, params: Params) -> Params:
     """``params`` plus their :func:`sampler_constants` under ``SAMPLER_CONSTANTS``, for a server or robot
-    process that samples many times from one checkpoint: the samplers then skip that work (−1.3 ms of a
-    ~21 ms batch-1 ``infer_step`` on the 2-core CPU). Same actions as the plain params (the same
-    functions compute the constants, only earlier). Training never sees the extra key."""
+    process that samples many times from one checkpoint: the samplers then skip that work (1–2 ms of a
+    ~20 ms batch-1 ``infer_step`` on the 2-core CPU, ``docs/model.md``). Same actions as the plain params
+    (the same functions compute the constants, only earlier). Training never sees the extra key."""
     return {**params, SAMPLER_CONSTANTS: sampler_constants(cfg, params)}
 
 
