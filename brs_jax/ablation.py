@@ -105,13 +105,18 @@ def load_spec(path: str | Path, overrides: Sequence[str] = ()) -> AblationSpec:
 
 
 # --- measurements ---------------------------------------------------------------------------------------------
+def _train_loss_rows(workdir: str | Path) -> list[dict[str, str]]:
+    """The ``train/loss`` rows of a run's ``metrics.csv``, in logging order."""
+    from brs_jax.metrics import CSV_NAME, read_csv
+
+    return [r for r in read_csv(Path(workdir) / CSV_NAME) if r["name"] == "train/loss"]
+
+
 def train_steps_per_second(workdir: str | Path) -> float | None:
     """Optimizer steps/s of a run: the median over the intervals between consecutive ``train/loss`` rows
     of ``metrics.csv``, so neither the compile before the first row nor the restart gap of a resumed run
     counts; None with fewer than two rows."""
-    from brs_jax.metrics import CSV_NAME, read_csv
-
-    rows = [r for r in read_csv(Path(workdir) / CSV_NAME) if r["name"] == "train/loss"]
+    rows = _train_loss_rows(workdir)
     steps = np.array([int(r["step"]) for r in rows])
     times = np.array([float(r["wall_time"]) for r in rows])
     ok = (np.diff(times) > 0) & (np.diff(steps) > 0)
@@ -122,9 +127,7 @@ def train_steps_per_second(workdir: str | Path) -> float | None:
 
 def final_train_loss(workdir: str | Path) -> float | None:
     """The last logged ``train/loss``."""
-    from brs_jax.metrics import CSV_NAME, read_csv
-
-    rows = [r for r in read_csv(Path(workdir) / CSV_NAME) if r["name"] == "train/loss"]
+    rows = _train_loss_rows(workdir)
     return float(rows[-1]["value"]) if rows else None
 
 
