@@ -532,11 +532,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--url", default=DEFAULT_URL, help="the policy server")
     p.add_argument("--robot", choices=("sim", "real"), default="sim", help="the simulated R1 or the real one")
     p.add_argument(
-        "--task", default="wipe_table", help="simulated task (brs_jax.mjx_env.TASKS) for --robot sim"
+        "--task",
+        default="wipe_table",
+        help="the task whose deployment settings apply (start pose, base range and limit, gripper close "
+        "stroke): a simulated task (brs_jax.mjx_env.TASKS) for --robot sim, a reference task "
+        "(brs_jax.layout.REFERENCE_TASKS) for --robot real",
     )
     p.add_argument("--seed", type=int, default=0, help="randomisation seed of the simulated task")
     p.add_argument(
         "--rosbridge", default="ws://10.0.0.20:9090", help="rosbridge on the Jetson, for --robot real"
+    )
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="scripted run: move to the start pose and start the policy without asking for ENTER",
     )
     p.add_argument("--seconds", type=float, default=60.0, help="how long to run the policy")
     p.add_argument(
@@ -593,20 +602,25 @@ def run_on_r1(
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    from brs_jax.hw.robot import R1Interface
+    from brs_jax.hw.robot import R1Interface, SafetyConfig, start_for_deployment
 
     if args.robot == "sim":
         from brs_jax.hw.sim_backend import SimR1Backend  # imports MuJoCo and JAX: simulation only
 
         backend: Any = SimR1Backend(args.task, seed=args.seed)
+        spec = backend.task_spec
     else:
         from brs_jax.hw.ros_backend import RosR1Backend
 
+        if args.task not in layout.REFERENCE_TASKS:
+            raise SystemExit(
+                f"--task {args.task!r} is not a reference task: {sorted(layout.REFERENCE_TASKS)}"
+            )
+        spec = layout.REFERENCE_TASKS[args.task]
         backend = RosR1Backend.connect(args.rosbridge)
-    r1 = R1Interface(backend).start()
+    r1 = R1Interface(backend, SafetyConfig.for_task(spec))
     try:
-        if not r1.wait_homed(120):
-            raise RuntimeError("the R1 did not reach its neutral pose within 120 s")
+        start_for_deployment(r1, spec, confirm=None if args.yes else input)
         summary = run_on_r1(
             r1,
             args.url,

@@ -109,6 +109,12 @@ TORSO_SQUAT_J12 = (1.74, -2.70)
 # --- grippers ----------------------------------------------------------------------------------------
 GRIPPER_STROKE_RANGE = (0.0, 100.0)  # mm, 0 = fully closed
 GRIPPER_HALF_STROKE = 50.0  # stroke <= this counts as closed (+1) in the training convention
+# Stroke commanded for an open gripper (closedness 0): brs-ctrl's GalaxeaR1Gripper default, which every
+# teleop and rollout script of the reference kept, so recorded "open" actions are 90 mm. The simulator and
+# the robot use this one value (the close stroke is per task, TaskSpec.gripper_close_stroke).
+GRIPPER_OPEN_STROKE = 90.0
+# Closedness the reference rollouts command with the start pose (``gripper_cmd`` 0.1: nearly open).
+START_GRIPPER_CLOSEDNESS = 0.1
 
 # --- mobile base -------------------------------------------------------------------------------------
 BASE_VEL_LIMIT = (1.5, 1.5, 3.0)  # hardware limits (m/s, m/s, rad/s), paper appendix
@@ -123,7 +129,16 @@ ARM_KD = (10.0, 50.0, 5.0, 1.0, 1.0, 0.4)
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
-    """Per-task normalisation and deployment constants of a reference BRS task (spec a.2, e.3)."""
+    """Per-task normalisation and deployment constants of a reference BRS task (spec a.2, e.3).
+
+    Deployment constants are those of the reference rollout scripts (brs-algo ``main/rollout/<task>``):
+    ``deploy_mobile_base_vel`` is both the range base actions are un-normalised with on the robot and the
+    base command limit (``R1Interface(mobile_base_cmd_limit=MOBILE_BASE_VEL_ACTION_MAX)``);
+    ``gripper_close_stroke`` the stroke of a closed gripper; ``start_*`` the ``INITIAL_QPOS`` the robot is
+    moved to (after the operator confirms) before a rollout. The start pose does not take part in ``==``
+    or ``hash``: specs that normalise and command alike are equal, so files written before it existed
+    still resolve to their reference task.
+    """
 
     pcd_x_range: tuple[float, float]
     pcd_y_range: tuple[float, float]
@@ -139,6 +154,32 @@ class TaskSpec:
     # State-based tasks (wipe_table) observe a goal instead of a point cloud; its min-max range.
     goal_low: tuple[float, ...] | None = None
     goal_high: tuple[float, ...] | None = None
+    start_torso: tuple[float, ...] | None = dataclasses.field(default=None, compare=False)
+    start_left_arm: tuple[float, ...] | None = dataclasses.field(default=None, compare=False)
+    start_right_arm: tuple[float, ...] | None = dataclasses.field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        widths = {"start_torso": 4, "start_left_arm": 6, "start_right_arm": 6}
+        given = {k: getattr(self, k) for k in widths if getattr(self, k) is not None}
+        if given and len(given) != len(widths):
+            raise ValueError(
+                f"TaskSpec start pose needs all of {sorted(widths)} or none, got {sorted(given)}"
+            )
+        for k, v in given.items():
+            if len(v) != widths[k]:
+                raise ValueError(f"TaskSpec.{k} needs {widths[k]} joint angles, got {len(v)}")
+
+    @property
+    def deploy_base_limit(self) -> tuple[float, float, float]:
+        """|v_x|, |v_y|, |ω_z| limit of base commands on the robot (the rollout range, else the default)."""
+        return self.deploy_mobile_base_vel if self.deploy_mobile_base_vel is not None else BASE_CMD_LIMIT
+
+    @property
+    def start_pose(self) -> dict[str, tuple[float, ...]] | None:
+        """{"torso", "left_arm", "right_arm"} → joint angles (rad) of the rollout start, or None."""
+        if self.start_torso is None:
+            return None
+        return {"torso": self.start_torso, "left_arm": self.start_left_arm, "right_arm": self.start_right_arm}
 
     @property
     def pcd_xyz_min(self) -> np.ndarray:
@@ -159,6 +200,9 @@ REFERENCE_TASKS: types.MappingProxyType[str, TaskSpec] = types.MappingProxyType(
             pad_pcd_if_less=False,
             gripper_close_stroke=1.0,
             horizon_steps=8400,
+            start_torso=(0.01170956, -0.06480368, -0.06577059, -0.03678382),
+            start_left_arm=(1.47320244, 2.82283323, -2.39968242, 0.04618586, -0.04400188, -0.02203692),
+            start_right_arm=(-1.54000939, 2.75047247, -2.27132666, -0.0316771, 0.05366865, 0.02300375),
         ),
         "clean_the_toilet": TaskSpec(
             (0.0, 1.0),
@@ -167,6 +211,9 @@ REFERENCE_TASKS: types.MappingProxyType[str, TaskSpec] = types.MappingProxyType(
             deploy_mobile_base_vel=(0.17, 0.15, 0.2),
             gripper_close_stroke=1.0,
             horizon_steps=4800,
+            start_torso=(0.04507549, -0.15606569, -0.37281176, 0.02517941),
+            start_left_arm=(1.51612224, 2.83734251, -2.39497914, 0.06206091, -0.07555695, 0.00982895),
+            start_right_arm=(-1.503665, 2.61041302, -2.01116604, 0.03022945, 0.11115978, 0.0534272),
         ),
         "lay_clothes_out": TaskSpec(
             (0.0, 2.3),
@@ -174,6 +221,9 @@ REFERENCE_TASKS: types.MappingProxyType[str, TaskSpec] = types.MappingProxyType(
             (-0.3, 2.0),
             deploy_mobile_base_vel=(0.25, 0.25, 0.3),
             horizon_steps=4800,
+            start_torso=(-0.00018469, -0.02381224, -0.16378878, -0.00182143),
+            start_left_arm=(1.54583152, 2.78541468, -2.3352779, 0.11783977, -0.13222753, -0.0264264),
+            start_right_arm=(-1.56691272, 2.74406209, -2.24469822, -0.13880591, 0.03090534, 0.08950716),
         ),
         "put_items_onto_shelves": TaskSpec(
             (0.0, 2.0),
@@ -181,6 +231,9 @@ REFERENCE_TASKS: types.MappingProxyType[str, TaskSpec] = types.MappingProxyType(
             (-0.3, 2.0),
             deploy_mobile_base_vel=(0.1, 0.15, 0.3),
             horizon_steps=2400,
+            start_torso=(0.015661, -0.073367, -0.342951, -0.027991),
+            start_left_arm=(1.29920638, 2.81973617, -2.41644043, -0.00392979, -0.12388298, -0.04762766),
+            start_right_arm=(-1.32845532, 2.83736596, -2.39677021, -0.00901277, 0.11162979, 0.02240851),
         ),
         "take_trash_outside": TaskSpec(
             (0.0, 4.0),
@@ -188,6 +241,16 @@ REFERENCE_TASKS: types.MappingProxyType[str, TaskSpec] = types.MappingProxyType(
             (-0.5, 1.6),
             deploy_mobile_base_vel=(0.35, 0.35, 0.3),
             horizon_steps=5200,
+            start_torso=(0.028215, -0.07880333, -0.12412, 0.02912167),
+            start_left_arm=(
+                1.48734574,
+                2.94314716,
+                -2.58810284,
+                -0.00185106383,
+                -0.000812056738,
+                0.0291258865,
+            ),
+            start_right_arm=(-1.56693262, 2.84392553, -2.37629965, 0.0035922, 0.03647163, 0.01210816),
         ),
     }
 )

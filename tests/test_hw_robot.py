@@ -8,22 +8,23 @@ import time
 import numpy as np
 import pytest
 
-from brs_jax import layout
+from brs_jax import command, layout
 from brs_jax.hw.robot import (
     NEUTRAL,
     Command,
     R1Interface,
     SafetyConfig,
-    base_filter,
     gripper_stroke,
     rate_limit,
+    start_for_deployment,
 )
+from brs_jax.normalize import NormStats
 from tests.hw.kinematic_robot import START, Clock, KinematicRobot
 
 
-def make() -> tuple[R1Interface, KinematicRobot, Clock]:
+def make(safety: SafetyConfig | None = None, **start) -> tuple[R1Interface, KinematicRobot, Clock]:
     robot, clock = KinematicRobot(START), Clock()
-    r1 = R1Interface(robot, SafetyConfig(), clock=clock).start(thread=False)
+    r1 = R1Interface(robot, safety or SafetyConfig(), clock=clock).start(thread=False, **start)
     return r1, robot, clock
 
 
@@ -78,8 +79,97 @@ def test_gripper_command_maps_to_stroke():
 
 
 def test_base_deadband_and_clip():
-    out = base_filter(np.array([0.005, -0.9, 0.04]), SafetyConfig())
+    out = command.base_command(np.array([0.005, -0.9, 0.04]), SafetyConfig().limits)
     np.testing.assert_allclose(out, [0.0, -0.3, 0.0])
+
+
+def test_one_open_stroke_for_the_simulator_and_the_robot():
+    """The reference's GalaxeaR1Gripper opens to 90 mm in every teleop and rollout script."""
+    from brs_jax.sim import controllers
+
+    spec = layout.REFERENCE_TASKS["put_items_onto_shelves"]
+    stats = NormStats.reference(spec)
+    action = np.zeros(21, np.float32)
+    action[layout.ACTION_SLICES["left_gripper"]] = -1.0  # open
+    action[layout.ACTION_SLICES["right_gripper"]] = 1.0  # close
+    sim = controllers.command_from_action(action, stats, spec.gripper_close_stroke)
+    host = command.robot_command(stats.unnormalize_actions(action), SafetyConfig.for_task(spec).limits)
+    np.testing.assert_array_equal(np.asarray(sim.gripper_stroke), [90.0, 0.5])
+    assert float(host["left_gripper"][0]) == 90.0 and float(host["right_gripper"][0]) == 0.5
+
+
+@pytest.mark.parametrize("task", sorted(layout.REFERENCE_TASKS))
+def test_deploy_settings_are_the_reference_rollouts(task):
+    """brs-algo main/rollout/<task>: base actions un-normalised with MOBILE_BASE_VEL_ACTION_MIN/MAX and
+    clipped to MAX (mobile_base_cmd_limit), GRIPPER_CLOSE_STROKE per task."""
+    rollout = {  # (MOBILE_BASE_VEL_ACTION_MAX, GRIPPER_CLOSE_STROKE) of each task's common.py
+        "clean_house_after_a_wild_party": ((0.3, 0.3, 0.3), 1.0),
+        "clean_the_toilet": ((0.17, 0.15, 0.2), 1.0),
+        "lay_clothes_out": ((0.25, 0.25, 0.3), 0.5),
+        "put_items_onto_shelves": ((0.1, 0.15, 0.3), 0.5),
+        "take_trash_outside": ((0.35, 0.35, 0.3), 0.5),
+    }
+    spec = layout.REFERENCE_TASKS[task]
+    vmax, close = rollout[task]
+    limits = SafetyConfig.for_task(spec).limits
+    assert limits.base_limit == vmax and limits.gripper_close_stroke == close
+    # A served policy's base action (un-normalised with the training range) → the rollout's un-normalisation.
+    y = np.array([0.8, -0.5, 0.6], np.float32)  # normalised base action, above the deadband
+    train = NormStats.reference(spec).unnormalize_actions(np.r_[y, np.zeros(18, np.float32)])["mobile_base"]
+    deploy = NormStats.reference(spec, deploy=True).unnormalize_actions(np.r_[y, np.zeros(18, np.float32)])
+    np.testing.assert_allclose(command.base_command(train, limits), deploy["mobile_base"], rtol=1e-6)
+    np.testing.assert_allclose(
+        command.base_command(np.array([1.0, -1.0, 1.0]), limits), np.multiply(vmax, [1, -1, 1])
+    )
+    # The start pose, as INITIAL_QPOS.
+    assert set(spec.start_pose) == {"torso", "left_arm", "right_arm"}
+
+
+def test_task_spec_start_pose_does_not_change_equality_or_normalisation():
+    import dataclasses
+
+    spec = layout.REFERENCE_TASKS["clean_the_toilet"]
+    bare = dataclasses.replace(spec, start_torso=None, start_left_arm=None, start_right_arm=None)
+    assert bare == spec and hash(bare) == hash(spec)  # files written before the field still resolve
+    assert NormStats.reference(bare).to_dict() == NormStats.reference(spec).to_dict()
+    with pytest.raises(ValueError, match="all of"):
+        dataclasses.replace(bare, start_torso=(0.0,) * 4)
+
+
+def test_start_pose_is_homed_to_slowly_with_the_grippers():
+    spec = layout.REFERENCE_TASKS["put_items_onto_shelves"]
+    r1, robot, clock = make(SafetyConfig.for_task(spec), pose=spec.start_pose, gripper=0.1)
+    home(r1, clock)
+    seq = np.array([c.joints["left_arm"] for c in robot.sent])
+    assert np.max(np.abs(np.diff(seq, axis=0))) <= 0.3 * r1.dt + 1e-12
+    for g, q in spec.start_pose.items():
+        np.testing.assert_allclose(robot.q[g], q, atol=1e-3)
+    # The reference's reset command: closedness 0.1 with the task's close stroke.
+    assert robot.sent[-1].gripper_strokes["left"] == pytest.approx(0.5 + 0.9 * (90.0 - 0.5))
+    with pytest.raises(ValueError, match="outside the joint limits"):
+        make(pose={"torso": [0.0, 0.0, 0.0, 9.0]})
+
+
+def test_estop_zeroes_the_base_and_holds_the_arms_within_the_call():
+    r1, robot, clock = make()
+    home(r1, clock)
+    wish = NEUTRAL["left_arm"] + 0.8
+    moving = {"arm_cmd": {"left": wish}, "base_cmd": [0.3, 0.2, 0.0]}
+    before = run(r1, clock, 20, moving)[-1]
+    assert before.base[0] > 0 and not np.allclose(before.joints["left_arm"], wish)
+    n = len(robot.sent)
+    stop = r1.estop()  # sent from this call, not at the next tick
+    assert len(robot.sent) == n + 1 and robot.sent[-1] is stop
+    np.testing.assert_array_equal(stop.base, 0.0)
+    np.testing.assert_array_equal(stop.joints["left_arm"], before.joints["left_arm"])
+    # Latched: further commands are ignored, the arms stay, the base stays stopped.
+    after = run(r1, clock, 30, moving)
+    assert all(np.all(c.base == 0) for c in after)
+    assert all(np.array_equal(c.joints["left_arm"], before.joints["left_arm"]) for c in after)
+    r1.release_estop()
+    assert np.all(run(r1, clock, 1, moving)[0].base == 0)  # the base needs its zero command first
+    run(r1, clock, 1, {"base_cmd": [0.0, 0.0, 0.0]})
+    assert run(r1, clock, 1, moving)[0].base[0] > 0
 
 
 def test_homing_moves_slowly_to_neutral_and_ignores_commands():
@@ -169,3 +259,26 @@ def test_background_ticking_and_close():
     n = len(robot.sent)
     time.sleep(0.05)
     assert len(robot.sent) == n  # no tick after close
+
+
+def test_deployment_start_waits_for_the_operator_then_homes_to_the_start_pose():
+    spec = layout.REFERENCE_TASKS["lay_clothes_out"]
+    robot = KinematicRobot(START)
+    r1 = R1Interface(robot, SafetyConfig.for_task(spec, home_speed=4.0, torso_speed=2.0))
+    prompts: list[tuple[str, int]] = []
+    try:
+        start_for_deployment(r1, spec, confirm=lambda p: prompts.append((p, len(robot.sent))), timeout_s=30)
+    finally:
+        r1.close()
+    (first, sent_before), (second, sent_after) = prompts
+    assert "start pose" in first and sent_before == 0  # nothing moved before the operator confirmed
+    assert "start the policy" in second and sent_after > 0 and r1.homed
+    for g, q in spec.start_pose.items():
+        np.testing.assert_allclose(robot.q[g], q, atol=1e-3)
+    # Scripted (--yes): no prompt at all.
+    r1 = R1Interface(KinematicRobot(START), SafetyConfig(home_speed=4.0, torso_speed=2.0))
+    try:
+        start_for_deployment(r1, spec, confirm=None, timeout_s=30)
+    finally:
+        r1.close()
+    assert r1.homed

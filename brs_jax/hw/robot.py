@@ -5,13 +5,21 @@ units, over a backend — the simulated R1 (:mod:`brs_jax.hw.sim_backend`) or th
 ``control()`` only records the wish (validated, clipped to the joint limits, base deadband and clip as the
 original); a 100 Hz tick thread turns it into commands:
 
-* **homing first**: from the measured pose the targets move slowly (``home_speed``) to the neutral pose;
-  commands are ignored (and the base held) until that is done;
+* **homing first**: from the measured pose the targets move slowly (``home_speed``) to the neutral pose, or
+  to a task's start pose (``start(pose=...)``, the reference rollouts' ``INITIAL_QPOS``); commands are
+  ignored (and the base held) until that is done;
 * **rate-limited tracking**: each joint target follows the wish with bounded velocity and acceleration
   (braking in time to stop on the wish), so a jump of the wish never becomes a jump of the robot;
 * **base**: bounded acceleration; a **watchdog** stops it when ``control()`` calls cease for
   ``watchdog_s``, and so does a dropped link; after either, the base stays stopped until a zero base
-  command has been seen (re-arm), so a stick still held never restarts it by surprise.
+  command has been seen (re-arm), so a stick still held never restarts it by surprise;
+* **software e-stop** (:meth:`R1Interface.estop`): in the calling thread, at once, the base is zeroed and
+  the joint targets stop where they are, and that command is sent; commands are ignored until
+  :meth:`R1Interface.release_estop` (then the base needs its zero command again).
+
+Actions become commands through :mod:`brs_jax.command`, the function the simulator uses too; the
+deployment settings of a reference task (deploy base range, close stroke) come from
+:meth:`SafetyConfig.for_task`.
 
 The original had none of this (``hardware_spec.md`` c: "no velocity/acceleration limits, no watchdog; the
 first control() call drives the arms straight to wherever JoyLo maps").
@@ -29,7 +37,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from brs_jax import layout
+from brs_jax import command, layout
 from brs_jax.hw.looping import PeriodicThread
 
 ARM_SIDES = ("left", "right")
@@ -49,7 +57,7 @@ NEUTRAL = {
 @dataclasses.dataclass(frozen=True)
 class JointGroupState:
     position: np.ndarray
-    velocity: np.ndarray
+    velocity: np.ndarray  # may be empty: a JointState is allowed to carry no velocities
     effort: np.ndarray
     seq: int = 0
     stamp: float = 0.0
@@ -79,7 +87,7 @@ class OdomState:
 class RobotState:
     joints: Mapping[str, JointGroupState]  # JOINT_GROUPS
     grippers: Mapping[str, GripperState]  # "left", "right"
-    odom: OdomState
+    odom: OdomState | None  # None: no odometry received (base_velocity is then zero)
     base_velocity: np.ndarray  # (3,) v_x, v_y, ω_z in the base frame
     pointcloud: Mapping[str, np.ndarray] | None = None  # xyz (N, 3) f32 base-COM frame, rgb (N, 3) u8
     stamp: float = 0.0
@@ -116,12 +124,15 @@ class SafetyConfig:
     home_speed: float = 0.3  # rad/s of the slow move to the neutral pose
     home_tolerance: float = 1e-3  # rad: homing is done when every target is this close to neutral
     base_accel: tuple[float, float, float] = layout.BASE_ACC_LIMIT
-    base_limit: tuple[float, float, float] = layout.BASE_CMD_LIMIT
-    base_deadband: tuple[float, float, float] = layout.BASE_CMD_DEADBAND
     watchdog_s: float = 0.25  # base stops when control() has not been called for this long
     base_rearm: bool = True  # after a watchdog stop or link loss, move again only after a zero base command
-    gripper_close_stroke: float = 1.0  # mm at command a = 1 (the teleop scripts' value)
-    gripper_open_stroke: float = 90.0  # mm at a = 0
+    # Action → command (base deadband/limit, gripper strokes); the default is the teleop scripts' (1 mm close).
+    limits: command.CommandLimits = dataclasses.field(default_factory=command.CommandLimits)
+
+    @classmethod
+    def for_task(cls, spec: layout.TaskSpec, **changes: Any) -> SafetyConfig:
+        """The deployment settings of a reference rollout of ``spec`` (``CommandLimits.for_task``)."""
+        return cls(limits=command.CommandLimits.for_task(spec), **changes)
 
 
 def rate_limit(
@@ -142,22 +153,38 @@ def rate_limit(
     return np.where(done, goal, new), np.where(done, 0.0, v)
 
 
-def base_filter(cmd: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
-    """The original's base command conditioning: zero below the deadband, clip to the limit."""
-    cmd = np.where(np.abs(cmd) < np.asarray(cfg.base_deadband), 0.0, cmd)
-    return np.clip(cmd, -np.asarray(cfg.base_limit), np.asarray(cfg.base_limit))
-
-
 def gripper_stroke(a: float, cfg: SafetyConfig) -> float:
-    """Closedness command a ∈ [0, 1] (1 = close) → stroke in mm, ``close + (1 − a)(open − close)``."""
+    """Closedness command a ∈ [0, 1] (1 = close) → stroke in mm (``brs_jax.command.gripper_stroke``)."""
     if not (0.0 <= a <= 1.0) or math.isnan(a):
         raise ValueError(f"gripper command must be in [0, 1] (1 = close), got {a}")
-    s = cfg.gripper_close_stroke + (1.0 - a) * (cfg.gripper_open_stroke - cfg.gripper_close_stroke)
-    return float(np.clip(s, *layout.GRIPPER_STROKE_RANGE))
+    return float(command.gripper_stroke(float(a), cfg.limits))
 
 
 class RobotError(RuntimeError):
     """The robot gave no state in time, or a command was malformed."""
+
+
+def start_for_deployment(
+    r1: R1Interface,
+    spec: layout.TaskSpec,
+    *,
+    confirm: Callable[[str], object] | None = input,
+    timeout_s: float = 120.0,
+    state_timeout_s: float = 10.0,
+) -> None:
+    """The reference rollouts' reset: once the operator confirms (``confirm(prompt)`` returns; ``None``:
+    scripted, no questions), move slowly to the task's start pose (the neutral pose if it has none) with the
+    grippers at ``layout.START_GRIPPER_CLOSEDNESS``, wait until there, and ask again before the policy runs.
+    Nothing is sent to the robot before the first confirmation."""
+    pose = spec.start_pose
+    where = "the task's start pose" if pose is not None else "the neutral pose"
+    if confirm is not None:
+        confirm(f"Press ENTER to move the R1 slowly to {where} ...")
+    r1.start(pose=pose, gripper=layout.START_GRIPPER_CLOSEDNESS, state_timeout_s=state_timeout_s)
+    if not r1.wait_homed(timeout_s):
+        raise RobotError(f"the R1 did not reach {where} within {timeout_s} s")
+    if confirm is not None:
+        confirm("At the start pose. Press ENTER to start the policy ...")
 
 
 # --- the interface ----------------------------------------------------------------------------------
@@ -178,15 +205,18 @@ class R1Interface:
         self._hz = hz
         self._clock = clock
         self._lock = threading.Lock()
+        self._send_lock = threading.Lock()
         self._thread: PeriodicThread | None = None
         self._target: dict[str, np.ndarray] = {}
         self._target_vel: dict[str, np.ndarray] = {}
         self._wish: dict[str, np.ndarray] = {}
         self._base = np.zeros(3)
         self._base_wish = np.zeros(3)
-        self._strokes = {s: safety.gripper_open_stroke for s in ARM_SIDES}
+        self._strokes = {s: safety.limits.gripper_open_stroke for s in ARM_SIDES}
+        self._home: dict[str, np.ndarray] = {g: q.copy() for g, q in NEUTRAL.items()}
         self._last_control = -math.inf
         self.homed = False
+        self.estopped = False
         self.base_armed = True
         self.clipped_commands = 0
         self.watchdog_trips = 0
@@ -194,9 +224,26 @@ class R1Interface:
         self._was_connected = True
 
     # --- lifecycle -----------------------------------------------------------------------------------
-    def start(self, *, state_timeout_s: float = 10.0, thread: bool = True) -> R1Interface:
-        """Wait for the first state, begin homing from it; with ``thread``, tick at 100 Hz in the
-        background (otherwise the caller calls :meth:`tick`)."""
+    def start(
+        self,
+        *,
+        state_timeout_s: float = 10.0,
+        thread: bool = True,
+        pose: Mapping[str, Any] | None = None,
+        gripper: float | None = None,
+    ) -> R1Interface:
+        """Wait for the first state, begin homing from it to ``pose`` ({torso, left_arm, right_arm}; default
+        the neutral pose), grippers to closedness ``gripper`` (default: kept as measured); with ``thread``,
+        tick at 100 Hz in the background (otherwise the caller calls :meth:`tick`)."""
+        home = {g: NEUTRAL[g].copy() for g in JOINT_GROUPS}
+        for g, q in (pose or {}).items():
+            if g not in home:
+                raise ValueError(f"start pose: unknown joint group {g!r}, expected one of {JOINT_GROUPS}")
+            home[g] = self._checked(f"start pose {g!r}", q, len(_LOW[g]))
+            if np.any(home[g] < _LOW[g]) or np.any(home[g] > _HIGH[g]):
+                raise ValueError(
+                    f"start pose {g!r} {home[g]} is outside the joint limits {_LOW[g]} … {_HIGH[g]}"
+                )
         deadline = time.monotonic() + state_timeout_s
         state = self.backend.state()
         while state is None and time.monotonic() < deadline:
@@ -211,8 +258,11 @@ class R1Interface:
                 )
                 self._target[g] = q
                 self._target_vel[g] = np.zeros_like(q)
-                self._wish[g] = NEUTRAL[g].copy()
+                self._wish[g] = home[g].copy()
+            self._home = home
             self._strokes = {s: float(state.grippers[s].position) for s in ARM_SIDES}
+            if gripper is not None:
+                self._strokes = {s: gripper_stroke(gripper, self.safety) for s in ARM_SIDES}
             self.homed = False
         if thread:
             self._thread = PeriodicThread("r1-interface", self._hz, self.tick, self._on_tick_error).start()
@@ -260,21 +310,44 @@ class R1Interface:
             wish[g] = clipped
         base = None
         if base_cmd is not None:
-            base = base_filter(self._checked("base_cmd", base_cmd, 3), self.safety)
+            base = command.base_command(self._checked("base_cmd", base_cmd, 3), self.safety.limits)
         strokes = {s: gripper_stroke(float(a), self.safety) for s, a in (gripper_cmd or {}).items()}
         with self._lock:
+            self._last_control = self._clock()
+            if self.estopped:  # commands are ignored until release_estop(); the watchdog stays fed
+                wish, base, strokes = {}, None, {}
             self._wish.update(wish)
             if base is not None:
                 self._base_wish = base
                 if not self.base_armed and not np.any(base):
                     self.base_armed = True
             self._strokes.update(strokes)
-            self._last_control = self._clock()
             action = {g: self._wish[g].copy() for g in JOINT_GROUPS if g in self._wish}
             action["mobile_base"] = self._base_wish.copy()
             for s in ARM_SIDES:
                 action[f"{s}_gripper"] = np.float64(self._strokes[s])
         return action
+
+    def estop(self) -> Command:
+        """Software e-stop, effective in this call: base zero, joint targets held where they are, and that
+        command sent now (not at the next tick). Latched until :meth:`release_estop`."""
+        with self._send_lock:
+            with self._lock:
+                self.estopped = True
+                self._base = np.zeros(3)
+                self._base_wish = np.zeros(3)
+                self.base_armed = not self.safety.base_rearm
+                for g in self._target:
+                    self._wish[g] = self._target[g].copy()
+                    self._target_vel[g] = np.zeros_like(self._target[g])
+                cmd = self._command()
+            self.backend.send(cmd)
+        return cmd
+
+    def release_estop(self) -> None:
+        """Accept commands again (the base after a zero base command, as after a watchdog stop)."""
+        with self._lock:
+            self.estopped = False
 
     def stop_mobile_base(self) -> None:
         """Zero base velocity now (no deceleration ramp), and require a zero command before moving again."""
@@ -295,6 +368,10 @@ class R1Interface:
     # --- the tick ------------------------------------------------------------------------------------
     def tick(self) -> Command:
         """One control period: watchdog, homing or rate-limited tracking, base ramp; sends the command."""
+        with self._send_lock:  # an e-stop's command is never overtaken by a tick computed before it
+            return self._tick()
+
+    def _tick(self) -> Command:
         now = self._clock()
         connected = self.backend.connected
         with self._lock:
@@ -309,13 +386,13 @@ class R1Interface:
                 self.base_armed = not self.safety.base_rearm
             self._was_connected = connected
             cfg = self.safety
-            if not self.homed:
+            if not self.homed and not self.estopped:
                 for g in JOINT_GROUPS:
                     accel = cfg.torso_accel if g == "torso" else cfg.arm_accel
                     self._target[g], self._target_vel[g] = rate_limit(
-                        self._target[g], self._target_vel[g], NEUTRAL[g], cfg.home_speed, accel, self.dt
+                        self._target[g], self._target_vel[g], self._home[g], cfg.home_speed, accel, self.dt
                     )
-                self.homed = all(np.all(np.abs(self._target[g] - NEUTRAL[g]) < cfg.home_tolerance)
+                self.homed = all(np.all(np.abs(self._target[g] - self._home[g]) < cfg.home_tolerance)
                                  for g in JOINT_GROUPS)  # fmt: skip
                 self._base = np.zeros(3)
             else:
@@ -367,6 +444,7 @@ class R1Interface:
 
     @property
     def last_joint_velocity(self) -> dict[str, np.ndarray]:
+        """As the robot reports them; a group whose state carries no velocities gives an empty array."""
         s = self.state()
         return {g: np.asarray(s.joints[g].velocity[: len(_LOW[g])]) for g in JOINT_GROUPS}
 

@@ -1,16 +1,16 @@
 """The R1's low-level control stack in JAX: the 10 Hz action becomes a command, the 100 Hz tick turns the
 command into actuator set-points.
 
-* Base: the R1Interface deadband and clip (``layout.BASE_CMD_DEADBAND``/``BASE_CMD_LIMIT``), the hardware
-  velocity limits, then a per-tick ramp that respects the paper's acceleration limits
+* Action → command: ``brs_jax.command.robot_command``, the function the robot host uses too (base deadband
+  and clip, joint-limit clip, gripper strokes with the task's close stroke and the one open stroke).
+* Base: the hardware velocity limits, then a per-tick ramp that respects the paper's acceleration limits
   (``layout.BASE_ACC_LIMIT``, in the base frame). The ramped base-frame velocity is rotated into the world
   frame for the planar base's velocity servos.
-* Torso and arms: targets clipped to the joint ranges (as R1Interface does), then a joint tracker moves
+* Torso and arms: targets clipped to the joint ranges, then a joint tracker moves
   the servo set-point toward the target by at most the R1Interface interpolation step (0.4 rad arms,
   0.1 rad torso per tick), further capped by the URDF joint velocity limits and a tracker speed cap. The servos are MuJoCo
   position actuators with the impedance gains (``r1.RobotConfig``).
-* Grippers: the closedness command maps to a stroke like R1Interface (``close + (1 - a)(open - close)``),
-  each finger moving at most its URDF speed per tick.
+* Grippers: each finger moves toward half the commanded stroke at most its URDF speed per tick.
 
 Everything is pure and works on one environment; the batch comes from ``vmap`` in the wrappers.
 """
@@ -25,11 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.command import CommandLimits, robot_command
 from brs_jax.normalize import NormStats
 from brs_jax.sim import r1
 
 TICK = 1.0 / layout.CONTROL_HZ
-GRIPPER_OPEN_STROKE = layout.GRIPPER_STROKE_RANGE[1]
 R1INTERFACE_STEP_ARM = 0.4  # rad per 100 Hz tick (R1Interface interpolation step)
 R1INTERFACE_STEP_TORSO = 0.1
 
@@ -71,17 +71,13 @@ jax.tree_util.register_dataclass(
 
 
 def command_from_action(action: jax.Array, norm_stats: NormStats, close_stroke: float) -> Command:
-    """Normalised 21-d action → robot command, with the R1Interface clipping and deadband."""
-    parts = norm_stats.unnormalize_actions(action)
-    base = parts["mobile_base"]
-    deadband = jnp.asarray(layout.BASE_CMD_DEADBAND, jnp.float32)
-    limit = jnp.minimum(jnp.asarray(layout.BASE_CMD_LIMIT), jnp.asarray(layout.BASE_VEL_LIMIT))
-    base = jnp.where(jnp.abs(base) < deadband, 0.0, base)
-    base = jnp.clip(base, -limit, limit)
-    upper = jnp.concatenate([parts["torso"], parts["left_arm"], parts["right_arm"]])
-    closed = jnp.concatenate([parts["left_gripper"], parts["right_gripper"]])
-    stroke = close_stroke + (1.0 - closed) * (GRIPPER_OPEN_STROKE - close_stroke)
-    return Command(base, upper, jnp.clip(stroke, *layout.GRIPPER_STROKE_RANGE))
+    """Normalised 21-d action → robot command (``brs_jax.command.robot_command``, as on the robot)."""
+    cmd = robot_command(
+        norm_stats.unnormalize_actions(action), CommandLimits(gripper_close_stroke=close_stroke)
+    )
+    upper = jnp.concatenate([cmd["torso"], cmd["left_arm"], cmd["right_arm"]])
+    stroke = jnp.concatenate([cmd["left_gripper"], cmd["right_gripper"]])
+    return Command(cmd["mobile_base"], upper, stroke)
 
 
 @dataclasses.dataclass(frozen=True)
