@@ -6,7 +6,8 @@ checkpoint and bundle and validated when loaded. The functions work on numpy arr
 jax is then never imported) and on jax arrays or tracers (jitted simulator and sampler) alike.
 
 Reference conventions (``wbvima_spec.md`` a.2, e.2):
-  * torso / arms: min-max with the fixed joint ranges to [-1, 1], not clipped;
+  * torso / arms: min-max with the fixed joint ranges to [-1, 1], not clipped (values far outside, beyond
+    ``MAX_SPANS`` ranges from the interval, are clamped there first so that no finite input overflows);
   * mobile base action and odometry observation: min-max with the task's base-velocity range, clipped;
   * grippers: binarised, stroke <= 50 mm is closed = +1, otherwise -1; un-normalised to the [0, 1]
     "closedness" command of ``R1Interface`` (1.0 if the prediction is > 0, else 0.0).
@@ -24,6 +25,11 @@ import numpy as np
 from brs_jax import layout
 
 FORMAT_VERSION = 1
+# An unclipped min-max input is clamped to [low - MAX_SPANS·span, high + MAX_SPANS·span] before scaling:
+# 2 (x - low) overflows float32 to inf for |x| ≳ 1.7e38 (and inf - inf is NaN downstream), while no real
+# reading is anywhere near that far out, so the clamp is the identity for every real value (bit for bit)
+# and keeps normalised values within ±(2·MAX_SPANS + 1), finite through the network.
+MAX_SPANS = 1e4
 
 
 class NormStatsError(ValueError):
@@ -73,8 +79,17 @@ class FieldNorm:
             return xp.where(x <= self.threshold, 1.0, -1.0).astype(xp.float32)
         low = np.asarray(self.low, np.float32)
         high = np.asarray(self.high, np.float32)
+        if not self.clip:
+            x = xp.clip(x, *self._bounds)
         y = 2.0 * (x - low) / (high - low) - 1.0
         return xp.clip(y, -1.0, 1.0) if self.clip else y
+
+    @property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The clamp of unclipped min-max inputs (``MAX_SPANS``), float32 like the inputs."""
+        low, high = np.asarray(self.low, np.float64), np.asarray(self.high, np.float64)
+        span = high - low
+        return (low - MAX_SPANS * span).astype(np.float32), (high + MAX_SPANS * span).astype(np.float32)
 
     def unnormalize(self, y: Any) -> Any:
         xp = _xp(y)

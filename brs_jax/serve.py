@@ -15,7 +15,13 @@ the un-normalised action chunk split by part, with timing in every reply.
   gets one tied to its connection. Requests with a ``seq`` are idempotent: resending the latest ``seq``
   returns the stored reply instead of pushing the observation twice.
 * **Bad input** gets an ``error`` reply naming the field; it never reaches the worker, so other clients
-  are not disturbed. A frame over ``--max-message-bytes`` closes its connection (code 1009).
+  are not disturbed. A frame over ``--max-message-bytes`` closes its connection (code 1009). A step whose
+  actions or tokens come out non-finite is answered with an ``internal`` error and not stored: the
+  session's history stays what it was.
+* **Bounded work.** At most ``--max-queue`` requests are outstanding (accepted, not yet answered) in the
+  server and ``--max-session-queue`` per session; beyond that a request gets ``overloaded`` at once. Queued
+  requests of a connection that closed are dropped unrun (a client that reconnects resends; ``seq`` makes
+  that safe).
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ log = logging.getLogger("brs_jax.serve")
 
 DEFAULT_PORT = 8765
 DEFAULT_BATCH_BUCKETS = (1, 2, 4, 8)
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # jax._src.dispatch.BACKEND_COMPILE_EVENT
 
 
@@ -64,13 +71,18 @@ class ServerConfig:
     max_message_bytes: int | None = None  # default: enough for max_points float64 points + 64 KiB
     session_ttl_s: float = 600.0  # a named session idle this long is forgotten
     max_sessions: int = 1024  # beyond this the least recently used named session is forgotten
-    max_queue: int = 256  # queued requests beyond this get an "overloaded" error
+    max_queue: int = 256  # outstanding requests (all sessions) beyond this get an "overloaded" error
+    max_session_queue: int = 8  # outstanding requests of one session beyond this get "overloaded"
     seed: int = 0  # server-side keys for requests that bring none
 
     def __post_init__(self) -> None:
         b = self.batch_buckets
         if not b or any(x < 1 for x in b) or list(b) != sorted(set(b)):
             raise ValueError(f"batch_buckets must be increasing positive sizes, got {b}")
+        if self.max_queue < 1 or self.max_session_queue < 1:
+            raise ValueError(
+                f"max_queue and max_session_queue must be >= 1, got {self.max_queue}, {self.max_session_queue}"
+            )
 
 
 # --- compile counting -------------------------------------------------------------------------------------
@@ -254,6 +266,10 @@ class PolicyServer:
         self._compiles_at_ready = compile_counter.count if compile_counter else 0
         self.max_message_bytes = config.max_message_bytes or (engine.spec.max_points * 28 + 65536)
         self._queue: queue.Queue = queue.Queue()
+        # Requests accepted and not yet answered (or dropped), per session key: the loop adds, the worker
+        # removes, under the lock.
+        self._outstanding: collections.Counter = collections.Counter()
+        self._outstanding_lock = threading.Lock()
         self._sessions: collections.OrderedDict[tuple[str, Any], Session] = collections.OrderedDict()
         self._seed_seq = np.random.SeedSequence(config.seed)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -290,11 +306,13 @@ class PolicyServer:
             "point_buckets": list(self.engine.point_buckets),
             "downsample": self.engine.core.downsample,
             "max_message_bytes": self.max_message_bytes,
+            "max_queue": self.config.max_queue,
+            "max_session_queue": self.config.max_session_queue,
             "compile_s": dict(self.engine.compile_s),
             "stats": {
                 **dict(self.stats),
                 "sessions": len(self._sessions),
-                "queued": self._queue.qsize(),
+                "queued": self._outstanding.total(),
                 **self._compile_stats(),
             },
         }
@@ -372,14 +390,13 @@ class PolicyServer:
             req = protocol.parse_request(msg, self.engine.spec)
             if req.type == protocol.METADATA:
                 return self.metadata() | {"id": req.id}
-            if self._queue.qsize() >= self.config.max_queue:
-                self.stats["overloaded"] += 1
-                return protocol.error_reply(
-                    protocol.OVERLOADED, "", f"{self._queue.qsize()} requests queued; retry later", rid
-                )
             work = Work(req, conn, t_recv)
             if req.obs is not None:
                 work.points = cloud_bucket(req.obs, self.engine.point_buckets)
+            refusal = self._admit(work)
+            if refusal:
+                self.stats["overloaded"] += 1
+                return protocol.error_reply(protocol.OVERLOADED, "", f"{refusal}; retry later", rid)
             self._queue.put(work)
             return None
         except protocol.ProtocolError as e:
@@ -389,6 +406,24 @@ class PolicyServer:
             log.exception("unexpected error handling a message")
             self.stats["internal_errors"] += 1
             return protocol.error_reply(protocol.INTERNAL, "", f"{type(e).__name__}: {e}", rid)
+
+    def _admit(self, work: Work) -> str:
+        """Count ``work`` as outstanding, or say which limit it would break (then it is not counted)."""
+        key = work.session_key
+        with self._outstanding_lock:
+            total = self._outstanding.total()
+            if total >= self.config.max_queue:
+                return f"{total} requests outstanding in the server (--max-queue {self.config.max_queue})"
+            if self._outstanding[key] >= self.config.max_session_queue:
+                return (f"{self._outstanding[key]} requests of this session outstanding "
+                        f"(--max-session-queue {self.config.max_session_queue})")  # fmt: skip
+            self._outstanding[key] += 1
+            return ""
+
+    def _release(self, works: Sequence[Work]) -> None:
+        with self._outstanding_lock:
+            self._outstanding.subtract(w.session_key for w in works)
+            self._outstanding += collections.Counter()  # drop the keys that reached zero
 
     def _send(self, conn: Connection, reply: dict[str, Any], t_recv: float) -> None:
         """In the loop: stamp the timing, pack, send (a closed connection just drops the reply)."""
@@ -424,11 +459,15 @@ class PolicyServer:
                     return
                 if isinstance(item, tuple):  # ("drop", conn id): forget that connection's own session
                     self._sessions.pop(("conn", item[1]), None)
-                elif not (
-                    item.conn.closed and item.request.session is None
-                ):  # nobody to answer, no one to resume
+                else:
                     pending.append(item)
-            pending = [w for w in pending if not (w.conn.closed and w.request.session is None)]
+            # Nobody to answer: a reconnecting client resends (seq makes that safe), so running it is waste.
+            gone = [w for w in pending if w.conn.closed]
+            if gone:
+                pending = [w for w in pending if not w.conn.closed]
+                self.stats["dropped"] += len(gone)
+                self._release(gone)
+                log.debug("dropped %d queued request(s) of closed connections", len(gone))
             if not pending:
                 continue
             batch, pending = self._select(pending)
@@ -442,6 +481,8 @@ class PolicyServer:
                         w,
                         protocol.error_reply(protocol.INTERNAL, "", f"{type(e).__name__}: {e}", w.request.id),
                     )
+            finally:
+                self._release(batch)
             self._expire()
 
     def _select(self, pending: list[Work]) -> tuple[list[Work], list[Work]]:
@@ -524,6 +565,13 @@ class PolicyServer:
             )
             self.stats["batches"] += 1
             for i, (w, s) in enumerate(items):
+                if not _finite(res, i):  # never sent to a robot, never kept in the history
+                    self.stats["non_finite"] += 1
+                    log.warning("non-finite %s result for session %s; history unchanged", kind, w.session_key)
+                    self._reply_from_worker(w, protocol.error_reply(
+                        protocol.INTERNAL, "", f"the policy produced non-finite values for this observation; "
+                        f"nothing was stored, the session stays at step {s.count}", w.request.id))  # fmt: skip
+                    continue
                 s.tokens, s.count = res.tokens[i], int(res.count[i])
                 timing = {"queue_ms": 1e3 * (t_start - w.t_recv), "inference_ms": res.inference_ms,
                           "batch_size": len(items), "batch_bucket": res.bucket}  # fmt: skip
@@ -544,6 +592,14 @@ class PolicyServer:
             s.last_seq, s.last_reply = req.seq, reply
         self.stats[f"{req.type}_requests"] += 1
         self._reply_from_worker(work, reply)
+
+
+def _finite(res: BatchResult, i: int) -> bool:
+    """Whether row ``i`` of a batch (its new tokens and, for infer, its actions) is all finite."""
+    arrays = [res.tokens[i]]
+    if res.normalized is not None and res.parts is not None:
+        arrays += [res.normalized[i], *(v[i] for v in res.parts.values())]
+    return all(bool(np.isfinite(a).all()) for a in arrays)
 
 
 def git_version() -> dict[str, Any] | None:
@@ -605,19 +661,32 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.max_sessions,
         help="sessions kept (least recently used go first)",
     )
-    p.add_argument(
-        "--max-queue", type=int, default=d.max_queue, help="queued requests before 'overloaded' errors"
-    )
+    p.add_argument("--max-queue", type=int, default=d.max_queue,
+                   help="requests outstanding in the server (all sessions) before 'overloaded' errors")  # fmt: skip
+    p.add_argument("--max-session-queue", type=int, default=d.max_session_queue,
+                   help="requests outstanding in one session before 'overloaded' errors")  # fmt: skip
     p.add_argument(
         "--seed", type=int, default=d.seed, help="seed of the keys drawn for requests that send none"
     )
-    p.add_argument("--log-level", default="INFO", help="logging level (DEBUG shows every dropped connection)")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS,
+                   help="logging level of the server's lines on stderr (DEBUG shows every dropped connection)")  # fmt: skip
     return p
+
+
+def configure_logging(level: str) -> None:
+    """The ``brs_jax`` loggers print at ``level`` on stderr through a handler of their own: importing orbax
+    (absl) already put a handler on the root logger, which makes ``logging.basicConfig`` a no-op."""
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger("brs_jax")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    configure_logging(args.log_level)
     from brs_jax.checkpoint import load_bundle
     from brs_jax.compile_cache import enable_compilation_cache
 
@@ -625,7 +694,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     config = ServerConfig(
         host=args.host, port=args.port, batch_buckets=args.batch_buckets, max_points=args.max_points,
         downsample=args.downsample, max_message_bytes=args.max_message_bytes, session_ttl_s=args.session_ttl,
-        max_sessions=args.max_sessions, max_queue=args.max_queue, seed=args.seed,
+        max_sessions=args.max_sessions, max_queue=args.max_queue, max_session_queue=args.max_session_queue,
+        seed=args.seed,
     )  # fmt: skip
     counter = CompileCounter()
     t = time.perf_counter()

@@ -114,3 +114,28 @@ def test_json_round_trip_and_validation(tmp_path):
 def test_fieldnorm_rejects_degenerate_ranges():
     with pytest.raises(NormStatsError):
         FieldNorm("minmax", 2, (0.0, 1.0), (1.0, 1.0))
+
+
+def test_finite_input_never_normalises_to_inf_or_nan_and_real_values_are_bit_identical(rng):
+    """A 2e38 joint value (finite float32) once overflowed ``2 (x - low)`` to inf; the clamp far outside the
+    range must leave every real value bit for bit as the plain formula gives it, numpy and jitted alike."""
+    stats = NormStats.reference(TASK)
+    huge = np.float32(2e38)
+    raw = {k: np.asarray(v, np.float32) for k, v in _raw_actions(rng, 64).items()}
+    raw["torso"][0] = [huge, -huge, np.finfo(np.float32).max, 1e9]
+    raw["left_arm"][1] = -np.finfo(np.float32).max
+    for a in (stats.normalize_actions(raw), np.asarray(jax.jit(stats.normalize_actions)(raw))):
+        assert np.isfinite(a).all(), a[:2]
+        assert (np.sign(a[0, 3:7]) == [1, -1, 1, 1]).all()
+        assert (np.abs(a[0, 3:7]) > 1e3).all()  # still far out, not wrapped or zeroed
+    real = _raw_actions(np.random.default_rng(1), 256)
+    real["torso"] = real["torso"] * 1.5  # out of range by half a range: unclipped, as the reference
+    for k in ("torso", "left_arm"):
+        f = stats.action[k]
+        x = np.asarray(real[k], np.float32)
+        lo, hi = np.asarray(f.low, np.float32), np.asarray(f.high, np.float32)
+        plain = 2.0 * (x - lo) / (hi - lo) - 1.0
+        assert f.normalize(x).tobytes() == plain.tobytes()
+        jitted = jax.jit(f.normalize)(x)
+        plain_jit = jax.jit(lambda v, lo=lo, hi=hi: 2.0 * (v - lo) / (hi - lo) - 1.0)(x)
+        assert np.asarray(jitted).tobytes() == np.asarray(plain_jit).tobytes()
