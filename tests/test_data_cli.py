@@ -28,7 +28,7 @@ def test_help_explains_every_flag():
     out = subprocess.run(
         [sys.executable, "-m", "brs_jax.data", "convert", "--help"], capture_output=True, text=True
     )
-    assert out.returncode == 0 and "--num-points" in out.stdout and "--drop-images" in out.stdout
+    assert out.returncode == 0 and "--task" in out.stdout and "--drop-images" in out.stdout
 
 
 def test_info_stats_and_show(tmp_path, capsys):
@@ -75,7 +75,7 @@ def test_convert(tmp_path, capsys, to):
         "--task",
         synthetic.SYNTHETIC_TASK,
     ]
-    assert main([*argv, "--num-points", "6"] if to == "training" else argv) == 0
+    assert main(argv) == 0
     assert str(out) in capsys.readouterr().out
     if to == "training":
         assert main(["verify", str(out)]) == 0

@@ -170,5 +170,5 @@ def test_collected_file_passes_verify(env, expert_episode, tmp_path):
         )
         assert "obs/goal" not in g
         strokes = g["action/left_gripper"][()]
-        assert strokes.max() == 100.0 and strokes.min() < 1.0  # opened and closed, as strokes in mm
+        assert strokes.max() == layout.GRIPPER_OPEN_STROKE and strokes.min() < 1.0  # opened and closed (mm)
         assert np.abs(g["action/mobile_base"][()]).max() > 0.1  # it drove

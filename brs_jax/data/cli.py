@@ -144,10 +144,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
             files,
             args.out,
             task_spec=resolve_task_spec(files, args.task),
-            num_points=args.num_points,
-            method=args.method,
             keep_images=not args.drop_images,
-            seed=args.seed,
         )
         print(f"wrote {args.out}: {n} episode(s)")
     else:
@@ -211,29 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub_add_parser(
         "convert",
         help="recordings -> one training file (--to training), or any BRS files -> TFDS/RLDS (--to tfds)",
-        description="--to training: crop + downsample point clouds, odometry into the base frame, as the "
-        "reference post-processing. --to tfds: step-level RLDS records in array_record format (no TensorFlow).",
+        description="--to training: odometry into the base frame and link poses by forward kinematics, as the "
+        "reference post-processing, point clouds as recorded (the loaders subsample). --to tfds: step-level RLDS records in array_record format (no TensorFlow).",
     )
     s.add_argument("paths", nargs="+", help=PATHS_HELP)
     s.add_argument("--to", choices=("training", "tfds"), required=True, help="output kind")
     s.add_argument("--out", required=True, help="training: the output .hdf5 file; tfds: the data directory")
-    s.add_argument("--task", default="", help=TASK_HELP + " (training: fixes the crop box)")
-    s.add_argument(
-        "--num-points",
-        type=int,
-        default=layout.NUM_POINTS,
-        help="training: keep at most this many points per frame (default %(default)s)",
-    )
-    s.add_argument(
-        "--method",
-        choices=("fps", "random"),
-        default="fps",
-        help="training: downsampling of frames with more points (farthest-point or uniform random)",
-    )
+    s.add_argument("--task", default="", help=TASK_HELP + " (training: the task spec stored in the file)")
     s.add_argument("--drop-images", action="store_true", help="training: leave out obs/rgb and obs/depth")
-    s.add_argument(
-        "--seed", type=int, default=0, help="training: seed of --method random (default %(default)s)"
-    )
     s.add_argument("--overwrite", action="store_true", help="tfds: replace an existing export")
     s.set_defaults(func=cmd_convert)
 

@@ -5,7 +5,9 @@ Two layouts exist (``wbvima_spec.md`` a.1, ``hardware_spec.md`` f):
 * **training** file: one merged file, root attributes ``num_demos``/``merging_time``/``merged_data_files`` and one
   group per episode (``demo_0 … demo_{K-1}``) holding the keys below; what the reference trainer reads.
 * **recording**: one episode per file, written by the JoyLo recorder, keys at the root and the recorder's
-  attributes on the root. It has raw T265 odometry instead of ``obs/odom/base_velocity``.
+  attributes on the root. It has raw T265 odometry; the reference's ``scripts/post_process.py`` adds
+  ``obs/odom/base_velocity`` and ``obs/link_poses/*`` to it in place, and brs-jax's recorder writes both
+  itself (so the reference's ``scripts/merge_data_files.py`` reads its files directly).
 
 The simulator's collector, the hardware recorder and every reader use these names, so what is written is what
 is read. Paths are relative to the episode group (a ``demo_i`` group or the root of a recording).
@@ -53,11 +55,18 @@ def gripper_state(side: str, field: str = "gripper_position") -> str:
 
 
 def rgb_image(camera: str) -> str:
+    """``obs/rgb/{camera}/img``: (T, H, W, 3) uint8 (the reference recorder's ``save_rgbd``)."""
     return f"obs/rgb/{camera}/img"
 
 
 def depth_image(camera: str) -> str:
+    """``obs/depth/{camera}/depth``: (T, H, W) float32 metres."""
     return f"obs/depth/{camera}/depth"
+
+
+def image_stamp(kind: str, camera: str) -> str:
+    """``obs/{rgb,depth}/{camera}/stamp``: (T,) float64 header stamps of the images."""
+    return f"obs/{kind}/{camera}/stamp"
 
 
 PCD_XYZ = "obs/point_cloud/fused/xyz"  # (T, N_max, 3) float32, metres, base-COM frame
@@ -73,7 +82,15 @@ ODOM_LINEAR_VELOCITY = "obs/odom/linear_velocity"
 ODOM_ANGULAR_VELOCITY = "obs/odom/angular_velocity"
 ODOM_STAMP = "obs/odom/stamp"
 
-LINK_POSES_PREFIX = "obs/link_poses/"  # optional {left_eef, right_eef, head} (T, 7), unused by WB-VIMA
+LINK_POSES_PREFIX = "obs/link_poses/"  # {left_eef, right_eef, head} (T, 7), unused by WB-VIMA
+LINK_POSE_NAMES = ("left_eef", "right_eef", "head")  # post_process.py's keys: base-COM position + xyzw
+
+
+def link_pose(name: str) -> str:
+    """``obs/link_poses/{left_eef,right_eef,head}``: (T, 7) float64, the reference post-processing's FK."""
+    return f"{LINK_POSES_PREFIX}{name}"
+
+
 GOAL = "obs/goal"  # our extension: (T, G) float32 goal of a state-based task (wipe_table)
 
 # --- actions ------------------------------------------------------------------------------------------

@@ -15,11 +15,12 @@ Keyboard (the terminal in raw mode; a key counts as held for ``hold_s`` after it
 | + (=) / - | jog the selected joint by ``jog_step`` rad |
 | z / c | left / right gripper (toggle) |
 | space / p / Enter / x | start-stop / pause / save / discard an episode |
+| Backspace / u | software e-stop (base zeroed, arms held) / release it |
 | Esc, Ctrl-C | quit |
 
 Gamepad (Linux joystick API, ``/dev/input/js*``, Xbox layout of the ``xpad`` driver): left stick → base
 (click: yaw), right stick → waist/lean, d-pad up/down → torso height, LB/RB → grippers, A/B/Y/X →
-start-stop/pause/save/discard; the arms hold their pose.
+start-stop/pause/save/discard, Back/Start → e-stop/release; the arms hold their pose.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ _STICK_KEYS = {
     "i": ("right", 1, 1.0), "k": ("right", 1, -1.0), "j": ("right", 0, -1.0), "l": ("right", 0, 1.0),
 }  # fmt: skip
 _HELD_BUTTONS = {"r": "up", "f": "down"}
-_PRESS_BUTTONS = {"z": "zl", "c": "zr", " ": "a", "p": "b", "\r": "y", "\n": "y", "x": "x"}
+_PRESS_BUTTONS = {"z": "zl", "c": "zr", " ": "a", "p": "b", "\r": "y", "\n": "y", "x": "x",
+                  "\x7f": "home", "\b": "home", "u": "plus"}  # fmt: skip
 _QUIT = {"\x1b", "\x03"}
 
 
@@ -139,7 +141,7 @@ class KeyboardDevice:
 # --- gamepad ----------------------------------------------------------------------------------------
 JS_EVENT = struct.Struct("<IhBB")  # time (ms), value, type, number — linux/joystick.h
 JS_BUTTON, JS_AXIS, JS_INIT = 0x01, 0x02, 0x80
-_PAD_BUTTONS = {0: "a", 1: "b", 2: "x", 3: "y", 4: "zl", 5: "zr", 9: "left_stick"}
+_PAD_BUTTONS = {0: "a", 1: "b", 2: "x", 3: "y", 4: "zl", 5: "zr", 6: "home", 7: "plus", 9: "left_stick"}
 _PAD_AXIS = AxisCalibration(center_range=(-2500.0, 2500.0), limits=(-32767.0, 32767.0))
 
 
@@ -179,7 +181,7 @@ class GamepadDevice:
         elif hat_y > 0:
             pressed.add("down")
         left = JoyConInput(left_stick, frozenset(pressed & {"zl", "left_stick", "up", "down"}))
-        right = JoyConInput(right_stick, frozenset(pressed & {"zr", "a", "b", "x", "y"}))
+        right = JoyConInput(right_stick, frozenset(pressed & {"zr", "a", "b", "x", "y", "home", "plus"}))
         return OperatorInput(left, right)
 
     def feedback(

@@ -8,6 +8,8 @@
 | ↑ / ↓ (left Joy-Con) | torso height along the stand–squat line of joints 1–2 |
 | ZL / ZR | left / right gripper (toggle on press, or hold) |
 | A / B / Y / X (right Joy-Con) | start-stop / pause / save / discard an episode |
+| HOME (right) or CAPTURE (left) | software e-stop: base zeroed, arms held, latched |
+| + (right) | release the e-stop (tracking resumes through engaging; the base after a zero stick) |
 
 Differences from the original (``hardware_spec.md`` b, §11 items 3 and 7): the torso keeps its **own**
 commanded state instead of adding to (and aliasing) the measured joint array; speeds are rates per second,
@@ -27,6 +29,8 @@ import numpy as np
 from brs_jax import layout
 
 EVENT_BUTTONS: Mapping[str, str] = {"a": "start_stop", "b": "pause", "y": "save", "x": "discard"}
+ESTOP_BUTTONS = frozenset({"home", "capture"})  # one on each Joy-Con, away from the sticks and triggers
+RELEASE_BUTTON = "plus"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +56,8 @@ class WholeBodyCommand:
     torso: np.ndarray  # (4,) joint targets, rad
     grippers: Mapping[str, float]  # "left"/"right" → closedness command in [0, 1] (1 = close)
     events: frozenset[str]  # recorder events pressed this step
+    estop: bool = False  # an e-stop button is down (held counts: it acts as long as it is pressed)
+    release: bool = False  # the release button was pressed this step
 
 
 _SQUAT = np.asarray(layout.TORSO_SQUAT_J12, np.float64)
@@ -118,4 +124,7 @@ class WholeBodyMapping:
                 self.grippers[side] = 1.0 if trigger in buttons else 0.0
 
         events = frozenset(EVENT_BUTTONS[b] for b in pressed if b in EVENT_BUTTONS)
-        return WholeBodyCommand(base, torso, dict(self.grippers), events)
+        estop = bool(buttons & ESTOP_BUTTONS)
+        return WholeBodyCommand(
+            base, torso, dict(self.grippers), events, estop, RELEASE_BUTTON in pressed and not estop
+        )

@@ -14,6 +14,10 @@ Fixed pitfalls of the original:
   excursion is reported; in bilateral mode the robot's (in-limit) pose pulls JoyLo back like a wall.
 * **Faults end safe.** Any failed transaction writes zero goal currents to every motor (broadcast, so it
   reaches motors that cannot reply) and raises :class:`JoyLoFault` for the caller to stop the base.
+* **The current loop runs at the bus's pace.** :class:`BilateralLoop` reads JoyLo and writes the bilateral
+  currents on its own thread (500 Hz by default; the paper reports 400–500 Hz), against the newest robot arm
+  state the 100 Hz teleop loop hands it; the teleop loop takes the newest reading from it. The original
+  read and wrote once per 100 Hz control iteration.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import json
 import math
 import os
 import tempfile
+import threading
 from collections.abc import Callable, Mapping
 from typing import Literal, TypeVar
 
@@ -31,6 +36,7 @@ import numpy as np
 
 from brs_jax import layout
 from brs_jax.hw import dynamixel as dxl
+from brs_jax.hw.looping import PeriodicThread
 
 TICKS_PER_RAD = 2048.0 / math.pi
 VEL_UNIT_RAD_S = dxl.VELOCITY_UNIT_RPM * 2.0 * math.pi / 60.0  # 0.02398 rad/s per Present Velocity unit
@@ -368,3 +374,70 @@ class JoyLoArms:
             raise JoyLoFault(
                 f"JoyLo bus fault: {e}; zero goal currents {'sent' if sent else 'could NOT be sent'}", e
             ) from e
+
+
+class BilateralLoop:
+    """JoyLo's bus on its own thread: each iteration is one sync read and, in bilateral mode, one sync write
+    of the law's currents toward the newest robot arm state given to :meth:`set_robot` (nothing is written
+    until the first one). The teleop loop reads :meth:`latest`. A bus fault ends the thread with zero
+    currents already sent (:meth:`JoyLoArms._guarded`) and is raised by the next :meth:`latest`, so the
+    caller stops the base within one of its own periods."""
+
+    def __init__(self, arms: JoyLoArms, hz: float = 500.0) -> None:
+        self.arms = arms
+        self.hz = hz
+        self._lock = threading.Lock()
+        self._robot: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None
+        self._reading: JoyLoReading | None = None
+        self._fresh = threading.Event()
+        self._thread: PeriodicThread | None = None
+        self.iterations = 0
+
+    def start(self, timeout_s: float = 1.0) -> BilateralLoop:
+        """Start the thread and wait for its first reading (a fault on it is raised here)."""
+        self._fresh.clear()
+        self._reading = None
+        self._thread = PeriodicThread("joylo-bilateral", self.hz, self._step, lambda e: self._fresh.set())
+        self._thread.start()
+        if not self._fresh.wait(timeout_s):
+            raise JoyLoFault(f"JoyLo gave no reading within {timeout_s} s")
+        self.latest()
+        return self
+
+    def _step(self) -> None:
+        reading = self.arms.read()
+        with self._lock:
+            self._reading, robot = reading, self._robot
+        self._fresh.set()
+        if robot is not None and self.arms.mode == "bilateral":
+            self.arms.apply_bilateral(reading, *robot)
+        self.iterations += 1
+
+    def set_robot(self, q_robot: Mapping[str, np.ndarray], qd_robot: Mapping[str, np.ndarray]) -> None:
+        """The robot's measured arms (rad, rad/s) the currents pull JoyLo toward from now on."""
+        robot = ({s: np.asarray(q_robot[s], np.float64) for s in SIDES},
+                 {s: np.asarray(qd_robot[s], np.float64) for s in SIDES})  # fmt: skip
+        with self._lock:
+            self._robot = robot
+
+    def latest(self) -> JoyLoReading:
+        """The newest reading; raises the thread's :class:`JoyLoFault` (or error) once it has stopped."""
+        if self._thread is None:
+            raise RuntimeError("BilateralLoop.start() was not called")
+        if self._thread.error is not None:
+            e = self._thread.error
+            raise e if isinstance(e, JoyLoFault) else JoyLoFault(f"JoyLo loop failed: {e!r}") from e
+        with self._lock:
+            assert self._reading is not None  # start() waited for it
+            return self._reading
+
+    @property
+    def achieved_hz(self) -> float:
+        loop = None if self._thread is None else self._thread.loop
+        return 0.0 if loop is None else loop.achieved_hz()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._thread.stop()
+        with self._lock:
+            self._robot = None

@@ -8,6 +8,13 @@ it; ``pause`` suspends and resumes sampling; a stopped episode waits for ``save`
 Differences from the original: samples are taken synchronously with the control loop (every 10th tick), so
 an observation and the action recorded with it belong together, and the action is the command the operator
 gave (clipped to the limits), not an intermediate interpolation step (``hardware_spec.md`` §11.6).
+
+A file also carries what the reference's ``scripts/post_process.py`` adds to a raw recording —
+``obs/odom/base_velocity`` (``lowdim.odom_to_base_velocity``) and ``obs/link_poses/{left_eef,right_eef,head}``
+(:func:`brs_jax.r1_kinematics.link_poses`, the same FK) — and, with ``save_rgbd``, the three cameras'
+``obs/rgb/*/img`` and ``obs/depth/*/depth`` as the reference recorder's ``save_rgbd``; so the reference's
+``scripts/merge_data_files.py`` and training dataset read it without post-processing (do not run
+post_process.py on it: its datasets exist already). Without odometry the odometry streams are zeros.
 """
 
 from __future__ import annotations
@@ -21,11 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from brs_jax import layout
-from brs_jax.data import keys, write_recording
-from brs_jax.hw.robot import ARM_SIDES, JOINT_GROUPS, RobotState
+from brs_jax import layout, r1_kinematics
+from brs_jax.data import keys, odom_to_base_velocity, write_recording
+from brs_jax.hw.robot import ARM_SIDES, JOINT_GROUPS, OdomState, RobotState
 
 IDLE, RECORDING, PAUSED, STOPPED = "idle", "recording", "paused", "stopped"
+# A robot without odometry records these (zero velocity, identity orientation, stamp 0).
+NO_ODOM = OdomState(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.zeros(3), 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,8 +51,38 @@ def _stamps_rate(stamps: np.ndarray, duration: float) -> float:
     return float((len(np.unique(stamps)) - 1) / duration) if duration > 0 else 0.0
 
 
-def build_episode(samples: Sequence[Sample]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Samples → (datasets keyed by HDF5 path, root attributes) in the raw recorder layout."""
+def _images(samples: Sequence[Sample]) -> dict[str, np.ndarray]:
+    """The three cameras' rgb/depth streams (``save_rgbd``); every sample must have every camera."""
+    ep: dict[str, np.ndarray] = {}
+    for cam in keys.CAMERAS:
+        frames = []
+        for i, s in enumerate(samples):
+            img = (s.state.images or {}).get(cam)
+            if img is None or "rgb" not in img or "depth" not in img:
+                raise ValueError(
+                    f"save_rgbd: sample {i} has no rgb/depth of the {cam!r} camera (RobotState.images); "
+                    "record without save_rgbd or use a robot that provides the camera images"
+                )
+            frames.append(img)
+        ep[keys.rgb_image(cam)] = np.stack([np.asarray(f["rgb"], np.uint8) for f in frames])
+        ep[keys.depth_image(cam)] = np.stack([np.asarray(f["depth"], np.float32) for f in frames])
+        stamps = np.asarray([float(f.get("stamp", 0.0)) for f in frames], np.float64)
+        ep[keys.image_stamp("rgb", cam)] = stamps
+        ep[keys.image_stamp("depth", cam)] = stamps.copy()
+        if ep[keys.rgb_image(cam)].ndim != 4 or ep[keys.rgb_image(cam)].shape[-1] != 3:
+            raise ValueError(f"{cam} rgb images must be (H, W, 3), got {ep[keys.rgb_image(cam)].shape[1:]}")
+        if ep[keys.depth_image(cam)].shape[:3] != ep[keys.rgb_image(cam)].shape[:3]:
+            raise ValueError(
+                f"{cam} depth images must be (H, W) like its rgb, got {ep[keys.depth_image(cam)].shape[1:]}"
+            )
+    return ep
+
+
+def build_episode(
+    samples: Sequence[Sample], *, save_rgbd: bool = False
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Samples → (datasets keyed by HDF5 path, root attributes) in the raw recorder layout, with the
+    post-processed base velocity and link poses (and the camera images with ``save_rgbd``)."""
     if not samples:
         raise ValueError("an episode needs at least one sample")
     ep: dict[str, np.ndarray] = {}
@@ -63,12 +102,20 @@ def build_episode(samples: Sequence[Sample]) -> tuple[dict[str, np.ndarray], dic
             )
         ep[keys.gripper_state(name, "seq")] = np.asarray([g.seq for g in gs], np.int64)
         ep[keys.gripper_state(name, "stamp")] = np.asarray([g.stamp for g in gs], np.float64)
-    odoms = [s.state.odom for s in samples]
+    odoms = [s.state.odom if s.state.odom is not None else NO_ODOM for s in samples]
     ep[keys.ODOM_POSITION] = np.stack([o.position for o in odoms]).astype(np.float64)
     ep[keys.ODOM_ORIENTATION] = np.stack([o.orientation for o in odoms]).astype(np.float64)
     ep[keys.ODOM_LINEAR_VELOCITY] = np.stack([o.linear_velocity for o in odoms]).astype(np.float64)
     ep[keys.ODOM_ANGULAR_VELOCITY] = np.stack([o.angular_velocity for o in odoms]).astype(np.float64)
     ep[keys.ODOM_STAMP] = np.asarray([o.stamp for o in odoms], np.float64)
+    ep[keys.ODOM_BASE_VELOCITY] = odom_to_base_velocity(
+        ep[keys.ODOM_LINEAR_VELOCITY], ep[keys.ODOM_ANGULAR_VELOCITY]
+    )
+    poses = r1_kinematics.link_poses({g: ep[keys.joint_state(g)] for g in JOINT_GROUPS})
+    for name in keys.LINK_POSE_NAMES:
+        ep[keys.link_pose(name)] = poses[name]
+    if save_rgbd:
+        ep.update(_images(samples))
     clouds = [s.state.pointcloud for s in samples]
     if all(c is not None for c in clouds):
         n_max = max(len(c["xyz"]) for c in clouds)
@@ -101,6 +148,11 @@ def build_episode(samples: Sequence[Sample]) -> tuple[dict[str, np.ndarray], dic
     if keys.PCD_XYZ in ep:
         pcd_stamps = np.asarray([c["stamp"] for c in clouds if "stamp" in c], np.float64)
         attrs[f"{keys.ATTR_OBS_FREQ_PREFIX}pcd_fused"] = _stamps_rate(pcd_stamps, duration)
+    if save_rgbd:
+        for cam in keys.CAMERAS:
+            for kind in ("rgb", "depth"):
+                rate = _stamps_rate(ep[keys.image_stamp(kind, cam)], duration)
+                attrs[f"{keys.ATTR_OBS_FREQ_PREFIX}{kind}_{cam}"] = rate
     return ep, attrs
 
 
@@ -113,12 +165,14 @@ class Recorder:
         folder: str,
         *,
         extra_attrs: Mapping[str, Any] | None = None,
+        save_rgbd: bool = False,
         writer: Callable[..., None] = write_recording,
         clock: Callable[[], float] | None = None,
     ) -> None:
         import time
 
         self.folder = folder
+        self.save_rgbd = save_rgbd
         self.extra_attrs = dict(extra_attrs or {})
         self._writer = writer
         self._clock = clock or time.monotonic
@@ -190,7 +244,7 @@ class Recorder:
 
     def _write(self, path: str, samples: list[Sample]) -> None:
         try:
-            episode, attrs = build_episode(samples)
+            episode, attrs = build_episode(samples, save_rgbd=self.save_rgbd)
             self._writer(path, episode, attrs={**attrs, **self.extra_attrs})
             self.saved.append(path)
             self.message = f"saved {path} ({len(samples)} samples): A starts an episode"

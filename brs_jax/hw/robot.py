@@ -92,6 +92,9 @@ class RobotState:
     pointcloud: Mapping[str, np.ndarray] | None = None  # xyz (N, 3) f32 base-COM frame, rgb (N, 3) u8
     stamp: float = 0.0
     goal: np.ndarray | None = None  # state-based tasks (simulation): the goal in the base-COM frame
+    # The three ZED cameras (optional, for recordings with save_rgbd): {"head", "left_wrist", "right_wrist"}
+    # → {"rgb": (H, W, 3) uint8, "depth": (H, W) float32 m, "stamp": float}.
+    images: Mapping[str, Mapping[str, Any]] | None = None
 
 
 @dataclasses.dataclass(frozen=True)

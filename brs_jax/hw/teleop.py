@@ -1,19 +1,28 @@
 """Whole-body teleoperation: JoyLo + Joy-Cons (or a keyboard/gamepad) → the R1 at 100 Hz, the recorder at
 10 Hz. ``python -m brs_jax.hw.teleop --robot sim|real`` (``--help`` explains every flag).
 
-Each 100 Hz iteration: read JoyLo (one sync read) and the Joy-Cons' newest reports → the whole-body mapping
-→ ``R1Interface.control`` → bilateral goal currents from the robot's measured arms → a recorder sample on
-each 10 Hz deadline → button events. States: ``engaging`` (arms are not commanded until JoyLo is within
-``engage_tolerance`` of the robot's arms; in bilateral mode the currents pull it there), ``tracking``, and
+Each 100 Hz iteration: the newest JoyLo reading and Joy-Con reports → the whole-body mapping →
+``R1Interface.control`` → the robot's measured arms to the bilateral current law → a recorder sample on each
+10 Hz deadline → button events. JoyLo's bus runs on its own thread at 500 Hz (``joylo.BilateralLoop``: one
+sync read and one write of currents per iteration); without it (``JoyLoJoyCons(loop=None)``) the read and
+the write happen once per iteration. States: ``engaging`` (arms are not commanded until JoyLo is within
+``engage_tolerance`` of the robot's arms; in bilateral mode the currents pull it there), ``tracking``,
 ``fault`` (a JoyLo bus fault: currents already zeroed, the base is stopped in the same iteration, arms hold,
-recording pauses; the bus is re-initialised every ``recover_every_s`` and tracking resumes via engaging).
-Stale Joy-Con reports (a dropped Bluetooth link) stop the base.
+recording pauses; the bus is re-initialised every ``recover_every_s`` and tracking resumes via engaging),
+and ``estop`` (HOME/CAPTURE, or Backspace on the keyboard: ``R1Interface.estop`` zeroes the base and holds
+the arms in that iteration; recording pauses; + releases it into engaging). Stale Joy-Con reports (a
+dropped Bluetooth link) stop the base.
+
+A robot whose arm joint states carry no velocities (the HDAS message allows an empty ``velocity``) gets
+them differentiated from the positions for the damping term, and one warning says so; a robot without
+odometry is teleoperated with one warning, and its recording has zero base velocity.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import os
 import sys
 import threading
@@ -26,12 +35,13 @@ import numpy as np
 from brs_jax import layout
 from brs_jax.hw.joycon import AXES, JoyConDevice, StickCalibration, StickFilter, calibrate_axis
 from brs_jax.hw.joycon_mapping import JoyConInput, MappingConfig, WholeBodyMapping
-from brs_jax.hw.joylo import JoyLoArms, JoyLoFault, JoyLoReading
+from brs_jax.hw.joylo import BilateralLoop, JoyLoArms, JoyLoFault, JoyLoReading
 from brs_jax.hw.looping import RateLoop
 from brs_jax.hw.recorder import Recorder
-from brs_jax.hw.robot import ARM_SIDES, R1Interface, SafetyConfig
+from brs_jax.hw.robot import ARM_SIDES, R1Interface, RobotState, SafetyConfig
 
-ENGAGING, TRACKING, FAULT = "engaging", "tracking", "fault"
+ENGAGING, TRACKING, FAULT, ESTOP = "engaging", "tracking", "fault", "estop"
+log = logging.getLogger(__name__)
 _DEFAULT_MAPPING = MappingConfig()
 DEFAULT_CONFIG_DIR = os.path.join(os.path.expanduser("~"), ".config", "brs_jax")
 
@@ -73,7 +83,8 @@ class OperatorDevice(Protocol):
 
 
 class JoyLoJoyCons:
-    """The BRS operator station: JoyLo arms (optional) + the two Joy-Cons."""
+    """The BRS operator station: JoyLo arms (optional) + the two Joy-Cons. With ``loop`` (a
+    :class:`BilateralLoop` over ``joylo``, started here) JoyLo's bus runs on its own thread."""
 
     def __init__(
         self,
@@ -81,11 +92,13 @@ class JoyLoJoyCons:
         joycons: Mapping[str, JoyConDevice],
         calibration: StickCalibration,
         *,
+        loop: BilateralLoop | None = None,
         deadzone_margin: float = 0.1,
         stale_s: float = 0.2,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.joylo = joylo
+        self.loop = loop.start() if loop is not None else None
         self.joycons = joycons
         self.calibration = calibration
         self.margin = deadzone_margin
@@ -95,7 +108,11 @@ class JoyLoJoyCons:
         self.report_age_ms = 0.0
 
     def poll(self) -> OperatorInput:
-        reading = self.joylo.read() if self.joylo is not None else None
+        reading = None
+        if self.loop is not None:
+            reading = self.loop.latest()
+        elif self.joylo is not None:
+            reading = self.joylo.read()
         now = self._clock()
         inputs, fresh, ages = {}, True, []
         for side in ARM_SIDES:
@@ -115,21 +132,59 @@ class JoyLoJoyCons:
     def feedback(
         self, inp: OperatorInput, q_robot: Mapping[str, np.ndarray], qd_robot: Mapping[str, np.ndarray]
     ) -> None:
-        if self.joylo is not None and self.joylo.mode == "bilateral" and inp.reading is not None:
+        if self.loop is not None:
+            self.loop.set_robot(q_robot, qd_robot)
+        elif self.joylo is not None and self.joylo.mode == "bilateral" and inp.reading is not None:
             self.joylo.apply_bilateral(inp.reading, q_robot, qd_robot)
 
     def reset(self, q_arms: Mapping[str, np.ndarray]) -> None:
         pass
 
     def recover(self) -> None:
+        if self.loop is not None:
+            self.loop.stop()
         if self.joylo is not None:
             self.joylo.recover()
+        if self.loop is not None:
+            self.loop.start()
 
     def close(self) -> None:
+        if self.loop is not None:
+            self.loop.stop()
         for dev in self.joycons.values():
             dev.close()
         if self.joylo is not None:
             self.joylo.close()
+
+
+class ArmVelocity:
+    """The robot's arm velocities for the bilateral damping term: as the joint states report them, or —
+    for a side whose states carry none — differentiated from successive positions over their header stamps
+    (the clock when stamps are missing), held between updates; zero until two positions were seen."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._prev: dict[str, tuple[np.ndarray, float]] = {}
+        self._vel = {s: np.zeros(6) for s in ARM_SIDES}
+        self.differentiated: set[str] = set()
+
+    def __call__(self, state: RobotState, q: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = {}
+        for side in ARM_SIDES:
+            js = state.joints[f"{side}_arm"]
+            reported = np.asarray(js.velocity, np.float64)[:6]
+            if reported.shape == (6,) and np.all(np.isfinite(reported)):
+                out[side] = reported
+                continue
+            self.differentiated.add(side)
+            t = float(js.stamp) if js.stamp > 0 else self._clock()
+            prev = self._prev.get(side)
+            if prev is None or t > prev[1]:
+                if prev is not None:
+                    self._vel[side] = (q[side] - prev[0]) / (t - prev[1])
+                self._prev[side] = (np.asarray(q[side], np.float64).copy(), t)
+            out[side] = self._vel[side]
+        return out
 
 
 class Teleop:
@@ -160,9 +215,29 @@ class Teleop:
         self._next_sample = -np.inf
         self.loop: RateLoop | None = None
         self.quit = False
+        self._arm_velocity = ArmVelocity(clock)
+        self.warnings: list[str] = []  # each said once (also logged)
+
+    def warn_once(self, message: str) -> None:
+        if message not in self.warnings:
+            self.warnings.append(message)
+            log.warning(message)
+
+    def _check_state(self, state: RobotState) -> None:
+        if state.odom is None:
+            self.warn_once(
+                "no odometry from the robot (/camera/odom/sample): teleoperating without it, the recorded "
+                "base velocity is zero"
+            )
+        if self._arm_velocity.differentiated:
+            self.warn_once(
+                f"the robot's {' and '.join(sorted(self._arm_velocity.differentiated))} arm joint states carry "
+                "no velocities: the bilateral damping term uses velocities differentiated from positions"
+            )
 
     def begin(self) -> None:
         """Start from the robot's measured pose (call after the robot has homed)."""
+        self._check_state(self.robot.state())
         q = self.robot.last_joint_position
         strokes = self.robot.last_gripper_state
         # Keep each gripper as it is (a held object stays held): closed when the stroke is at most half.
@@ -183,9 +258,19 @@ class Teleop:
             return self._enter_fault(e)
         self.quit = inp.quit
         cmd = self.mapping.step(inp.left, inp.right, self.dt)
+        if cmd.estop and self.mode != ESTOP:
+            self.robot.estop()  # base zero and arms held, sent in this iteration
+            self.mode = ESTOP
+            if self.recorder is not None:
+                self.recorder.pause()
+        elif cmd.release and self.mode == ESTOP:
+            self.robot.release_estop()
+            self.mode = ENGAGING
+        state = self.robot.state()
         q_robot = self.robot.last_joint_position
-        qd_robot = self.robot.last_joint_velocity
         arms_robot = {s: q_robot[f"{s}_arm"] for s in ARM_SIDES}
+        qd_arms = self._arm_velocity(state, arms_robot)
+        self._check_state(state)
         if self.mode == ENGAGING and self._aligned(inp, arms_robot):
             self.mode = TRACKING
             self._arms = None
@@ -196,7 +281,7 @@ class Teleop:
         else:  # engaging: nothing moves; the bilateral currents pull JoyLo toward the robot
             action = self.robot.control()
         try:
-            self.device.feedback(inp, arms_robot, {s: qd_robot[f"{s}_arm"] for s in ARM_SIDES})
+            self.device.feedback(inp, arms_robot, qd_arms)
         except JoyLoFault as e:
             return self._enter_fault(e)
         if self.recorder is not None:
@@ -322,6 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("passive", "bilateral"),
         default="bilateral",
         help="passive: torque off, JoyLo only reads; bilateral: the robot's arm pose is felt",
+    )
+    p.add_argument(
+        "--joylo-hz",
+        type=float,
+        default=500.0,
+        help="rate of JoyLo's own bus thread (one sync read + one current write per iteration)",
     )
     p.add_argument(
         "--joylo-latency-ms",
@@ -450,7 +541,8 @@ def _make_device(args: argparse.Namespace) -> OperatorDevice:
         joylo = _open_joylo(args)
         joylo.connect(args.joylo_mode)
     joycons = {s: JoyConDevice(s).open() for s in ARM_SIDES}
-    return JoyLoJoyCons(joylo, joycons, calibration)
+    loop = BilateralLoop(joylo, args.joylo_hz) if joylo is not None else None
+    return JoyLoJoyCons(joylo, joycons, calibration, loop=loop)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
