@@ -51,7 +51,8 @@ def base_com_offset() -> np.ndarray:
     return np.asarray(kinematics()["derived"]["base_link_com_offset_used_by_pybullet_kinematics"], np.float64)
 
 
-def _rpy(rpy: Any) -> np.ndarray:
+def rpy_to_mat(rpy: Any) -> np.ndarray:
+    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
     r, p, y = (float(v) for v in rpy)
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
@@ -87,7 +88,7 @@ def frame_poses(frame: str, q: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np
     for j in _chain(frame):
         o = j["origin"]
         pos = pos + rot @ np.asarray(o["xyz"], np.float64)
-        rot = rot @ _rpy(o["rpy"])
+        rot = rot @ rpy_to_mat(o["rpy"])
         if j["type"] == "fixed":
             continue
         axis = np.asarray(j["axis"], np.float64)

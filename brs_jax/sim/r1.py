@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.r1_kinematics import rpy_to_mat
 
 ASSET_PACKAGE = "brs_jax.sim.assets"
 KINEMATICS_FILE = "r1_kinematics.json"
@@ -79,16 +80,6 @@ def ground_z() -> float:
 def to_base_com(xyz_base_link: Any) -> Any:
     """Points in the ``base_link`` frame → the base-COM frame of recorded data (same axes, shifted)."""
     return xyz_base_link - base_com_offset().astype(np.float32)
-
-
-def rpy_to_mat(rpy: Any) -> np.ndarray:
-    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
 
 
 def mat_to_quat(mat: np.ndarray) -> np.ndarray:
