@@ -13,7 +13,7 @@ from brs_jax.hw import ros_msgs as msgs
 from brs_jax.hw.robot import NEUTRAL, R1Interface
 from brs_jax.hw.ros_backend import RosR1Backend
 from brs_jax.hw.rosbridge import RosbridgeClient, wait_until
-from tests.hw.rosbridge_standin import RosbridgeStandIn, joint_feedback, odometry, pointcloud2
+from tests.hw.rosbridge_standin import RosbridgeStandIn, joint_feedback, odometry
 
 LIVENESS_S = 10.0  # generous: only for "eventually"; behaviour is asserted exactly
 
@@ -22,11 +22,31 @@ def test_pointcloud2_decoding_unpacks_rgb_and_drops_nans(rng):
     xyz = rng.normal(size=(50, 3)).astype(np.float32)
     xyz[7] = np.nan
     rgb = rng.integers(0, 256, (50, 3)).astype(np.uint8)
-    d = msgs.decode_pointcloud2(pointcloud2(xyz, rgb, 12.5))
+    d = msgs.decode_pointcloud2(msgs.pointcloud2(xyz, rgb, 12.5))
     keep = np.arange(50) != 7
     np.testing.assert_array_equal(d["xyz"], xyz[keep])
     np.testing.assert_array_equal(d["rgb"], rgb[keep])
     assert d["stamp"] == 12.5
+
+
+def test_pointcloud2_records_decode_alone_as_with_the_whole_cloud(rng):
+    """The ZED driver's organized cloud (NaN holes, BGRA bytes with alpha 255): a few records gathered from the
+    base64 text equal the same records of the fully decoded cloud, and the alpha byte never reaches rgb."""
+    xyz = rng.normal(size=(36, 64, 3)).astype(np.float32)
+    xyz[rng.random((36, 64)) < 0.2] = np.nan
+    rgb = rng.integers(0, 256, (36, 64, 3)).astype(np.uint8)
+    msg = msgs.pointcloud2(xyz, rgb, 3.0, frame_id=msgs.ZED_FRAME["head"], alpha=255)
+    assert (msg["height"], msg["width"], msg["row_step"], msg["is_dense"]) == (36, 64, 16 * 64, False)
+    idx = rng.choice(36 * 64, 100, replace=False)  # few enough for the gather path
+    few_xyz, few_rgb = msgs.PointCloud2View(msg).points(idx)
+    all_xyz, all_rgb = msgs.PointCloud2View(msg).points()
+    np.testing.assert_array_equal(few_xyz, xyz.reshape(-1, 3)[idx])
+    np.testing.assert_array_equal(few_rgb, rgb.reshape(-1, 3)[idx])
+    np.testing.assert_array_equal(all_xyz, xyz.reshape(-1, 3))
+    np.testing.assert_array_equal(all_rgb, rgb.reshape(-1, 3))
+    short = {**msg, "data": msg["data"][: len(msg["data"]) // 2]}
+    with pytest.raises(msgs.MessageError, match="need 36864"):
+        msgs.PointCloud2View(short, "/zed/cloud")
 
 
 def test_decoders_name_the_missing_field():
@@ -49,7 +69,7 @@ def publish_robot_state(standin: RosbridgeStandIn, seq: int = 1, arm_extra: int 
     # T265 at the rear, yawed 180°: moving the base forward reads as −x in the sensor frame.
     standin.publish(msgs.ODOMETRY, odometry([1, 2, 0], [0, 0, 0, 1], [-0.2, 0.1, 0.0], [0, 0, 0.3], t))
     xyz = np.array([[0.5, 0.0, 0.8], [1.0, -0.2, 0.3]], np.float32)
-    standin.publish(msgs.FUSED_POINTCLOUD, pointcloud2(xyz, np.array([[255, 0, 0], [0, 128, 255]]), t))
+    standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, np.array([[255, 0, 0], [0, 128, 255]]), t))
 
 
 @pytest.fixture
@@ -188,3 +208,21 @@ def test_client_without_server_keeps_trying_and_counts_dropped_publishes():
             c.publish("/never", {})
     finally:
         c.close()
+
+
+def test_pointcloud_subscription_is_throttled_to_the_newest_message(rig):
+    """The fused cloud is subscribed with rosbridge's throttle_rate (100 ms) and queue_length 1: of a 30 Hz stream
+    the backend receives one message per 100 ms, the newest at that time."""
+    standin, backend, _r1 = rig
+    op = standin.subscribe_ops[msgs.FUSED_POINTCLOUD]
+    assert (op["throttle_rate"], op["queue_length"]) == (100, 1)
+    assert standin.subscribe_ops[msgs.ARM_FEEDBACK["left"]]["throttle_rate"] == 0  # joint states: every one
+    xyz = np.zeros((4096, 3), np.float32)
+    rgb = np.zeros((4096, 3), np.uint8)
+    time.sleep(0.15)  # past the window of the rig's first cloud
+    sent, t0 = 0, time.monotonic()
+    while time.monotonic() - t0 < 1.0:
+        sent += standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, rgb, 2000.0 + sent))
+        time.sleep(1 / 30)
+    assert 6 <= sent <= 11  # 10 Hz out of ~30 offered (fewer only if this machine is very slow)
+    assert wait_until(lambda: backend.state().pointcloud["stamp"] >= 2000.0, LIVENESS_S)

@@ -3,7 +3,10 @@
 Each tick publishes the two arm and the torso targets (``sensor_msgs/JointState``, positions only), the
 chassis velocity (``geometry_msgs/Twist``) and both gripper strokes (``std_msgs/Float32``, latched) at the
 interface's 100 Hz. Feedback (HDAS joint states, grippers, T265 odometry, optionally the fused point cloud)
-updates the state the getters read. The link state is :attr:`connected`; :class:`R1Interface` stops the base
+updates the state the getters read. The cloud comes from ``/r1_jetson/fused_pcd`` (the reference's Jetson node
+or ``python -m brs_jax.hw.pcd_fusion``), throttled by rosbridge to ``pointcloud_throttle_ms`` (a 4096-point
+cloud is ~87 KB of base64 JSON; the recorder and the policy read 10 Hz), or from a callable such as
+``FusionNode.latest`` in the same process. The T265 publishes at 200 Hz; ``odom_throttle_ms`` thins it. The link state is :attr:`connected`; :class:`R1Interface` stops the base
 when it drops, and the client reconnects and re-advertises by itself.
 
 The arm feedback keeps the full message arrays (the original sliced ``[data.velocity][:6]``, a list of one,
@@ -14,7 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -28,9 +31,18 @@ from brs_jax.hw.rosbridge import Callback, RosbridgeClient
 class RosR1Backend:
     """Backend for :class:`~brs_jax.hw.robot.R1Interface` on a rosbridge websocket (``ws://host:9090``)."""
 
-    def __init__(self, client: RosbridgeClient, *, pointcloud: bool = True, clock: Any = time.time) -> None:
+    def __init__(
+        self,
+        client: RosbridgeClient,
+        *,
+        pointcloud: bool | Callable[[], Mapping[str, Any] | None] = True,
+        pointcloud_throttle_ms: int = 100,
+        odom_throttle_ms: int = 10,
+        clock: Any = time.time,
+    ) -> None:
         self.client = client
         self._clock = clock
+        self._pcd_source = pointcloud if callable(pointcloud) else None
         self._lock = threading.Lock()
         self._joints: dict[str, JointGroupState] = {}
         self._grippers: dict[str, GripperState] = {}
@@ -46,14 +58,16 @@ class RosR1Backend:
             client.subscribe(msgs.ARM_FEEDBACK[side], msgs.JOINT_STATE, self._on_joints(f"{side}_arm"))
             client.subscribe(msgs.GRIPPER_FEEDBACK[side], msgs.JOINT_STATE, self._on_gripper(side))
         client.subscribe(msgs.TORSO_FEEDBACK, msgs.JOINT_STATE, self._on_joints("torso"))
-        client.subscribe(msgs.ODOMETRY, msgs.ODOMETRY_TYPE, self._on_odom)
-        if pointcloud:
-            client.subscribe(msgs.FUSED_POINTCLOUD, msgs.POINTCLOUD2, self._on_pcd)
+        client.subscribe(msgs.ODOMETRY, msgs.ODOMETRY_TYPE, self._on_odom, throttle_ms=odom_throttle_ms)
+        if pointcloud is True:
+            client.subscribe(msgs.FUSED_POINTCLOUD, msgs.POINTCLOUD2, self._on_pcd,
+                             throttle_ms=pointcloud_throttle_ms, queue_length=1)  # fmt: skip
 
     @classmethod
-    def connect(cls, url: str, *, timeout_s: float = 5.0, pointcloud: bool = True) -> RosR1Backend:
+    def connect(cls, url: str, *, timeout_s: float = 5.0, **kwargs: Any) -> RosR1Backend:
+        """A started backend on ``url`` (keyword arguments as the constructor's)."""
         client = RosbridgeClient(url)
-        backend = cls(client, pointcloud=pointcloud)
+        backend = cls(client, **kwargs)
         client.start()
         if not client.wait_connected(timeout_s):
             client.close()
@@ -115,8 +129,11 @@ class RosR1Backend:
                 return None
             odom = self._odom
             base_velocity = odom_to_base_velocity(odom.linear_velocity, odom.angular_velocity)
-            return RobotState(dict(self._joints), dict(self._grippers), odom, np.asarray(base_velocity),
-                              self._pcd, self._clock())  # fmt: skip
+            pcd = self._pcd
+        if self._pcd_source is not None:
+            pcd = self._pcd_source()
+        return RobotState(dict(self._joints), dict(self._grippers), odom, np.asarray(base_velocity), pcd,
+                          self._clock())  # fmt: skip
 
     @property
     def connected(self) -> bool:

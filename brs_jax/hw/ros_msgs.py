@@ -28,6 +28,13 @@ TORSO_FEEDBACK = "/hdas/feedback_torso"
 GRIPPER_FEEDBACK = {"left": "/hdas/feedback_gripper_left", "right": "/hdas/feedback_gripper_right"}
 ODOMETRY = "/camera/odom/sample"
 FUSED_POINTCLOUD = "/r1_jetson/fused_pcd"
+FUSED_FRAME = "base_link"  # the reference's label of its base-COM frame cloud (hardware_spec d)
+# The ZED driver's clouds that the fusion reads (brs-ctrl jetson/pcd_fusion.py; multicam_single_nodelet.launch).
+ZED_CAMERAS = ("head", "left_wrist", "right_wrist")
+ZED_POINTCLOUD = {
+    cam: f"/zed_multi_cams/zed2_{cam}/zed_nodelet_{cam}/point_cloud/cloud_registered" for cam in ZED_CAMERAS
+}
+ZED_FRAME = {cam: f"zed2_{cam}_left_camera_frame" for cam in ZED_CAMERAS}
 
 JOINT_STATE = "sensor_msgs/JointState"
 TWIST = "geometry_msgs/Twist"
@@ -110,26 +117,142 @@ def _bytes(data: Any) -> bytes:
 
 
 _PC2_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+_FLOAT32 = 7
+# x, y, z, rgb as four float32 at offsets 0, 4, 8, 12 of a 16-byte point: the ZED driver's clouds and the fusion
+# node's output (``ros_numpy``'s fields for the reference's ``merge_xyz_rgb`` record).
+XYZRGB_FIELDS: tuple[dict[str, Any], ...] = tuple(
+    {"name": k, "offset": 4 * i, "datatype": _FLOAT32, "count": 1}
+    for i, k in enumerate(("x", "y", "z", "rgb"))
+)
+XYZRGB_POINT_STEP = 16
+_B64_LUT = np.zeros(256, np.uint8)
+_B64_LUT[np.frombuffer(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/", np.uint8)] = (
+    np.arange(64)
+)
+
+
+def pointcloud2(
+    xyz: np.ndarray, rgb: np.ndarray, t: float, *, frame_id: str = FUSED_FRAME, seq: int = 0, alpha: int = 0
+) -> dict[str, Any]:
+    """A PointCloud2 of x, y, z, rgb float32 (NaN allowed), ``data`` base64 as rosbridge sends it.
+
+    ``xyz`` (N, 3) gives height 1, width N (the fusion node: ``ros_numpy.array_to_pointcloud2`` of a 1-D
+    record); (H, W, 3) an organized H × W cloud (the ZED driver). The colour is the uint32
+    ``alpha << 24 | R << 16 | G << 8 | B`` stored as float32: ``alpha`` 0 is the reference's ``merge_xyz_rgb``,
+    255 the ZED SDK's BGRA bytes.
+    """
+    xyz = np.asarray(xyz, np.float32)
+    rgb = np.asarray(rgb)
+    if xyz.shape[-1] != 3 or rgb.shape != xyz.shape or xyz.ndim not in (2, 3):
+        raise ValueError(
+            f"pointcloud2 needs xyz and rgb of one shape (N, 3) or (H, W, 3); got {xyz.shape}, {rgb.shape}"
+        )
+    height, width = (1, xyz.shape[0]) if xyz.ndim == 2 else xyz.shape[:2]
+    rec = np.empty((height * width, 4), "<f4")
+    rec[:, :3] = xyz.reshape(-1, 3)
+    c = rgb.reshape(-1, 3).astype("<u4")
+    rec[:, 3] = ((np.uint32(alpha) << 24) | (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).view("<f4")
+    return {
+        "header": header(t, seq, frame_id), "height": int(height), "width": int(width),
+        "fields": [dict(f) for f in XYZRGB_FIELDS], "is_bigendian": False, "point_step": XYZRGB_POINT_STEP,
+        "row_step": XYZRGB_POINT_STEP * int(width), "is_dense": bool(np.isfinite(rec[:, :3]).all()),
+        "data": base64.b64encode(rec.tobytes()).decode("ascii"),
+    }  # fmt: skip
+
+
+def _b64_records(text: bytes, idx: np.ndarray, step: int) -> np.ndarray:
+    """Records ``idx`` (K,) of ``step`` bytes from base64 ``text`` without decoding the rest: (K, step) uint8.
+
+    Record i spans bytes [step·i, step·(i+1)), inside the 3-byte groups from ⌊step·i / 3⌋ on, which are the
+    4-character groups at the same index of the text.
+    """
+    groups = -(-(step + 2) // 3)  # 3-byte groups a record can straddle
+    first = (idx.astype(np.int64) * step) // 3
+    chars = np.frombuffer(text, np.uint8)
+    pos = np.minimum(4 * first[:, None] + np.arange(4 * groups), len(chars) - 1)  # the tail is never used
+    v = _B64_LUT[chars[pos]].reshape(-1, groups, 4)
+    out = np.empty((len(idx), groups, 3), np.uint8)
+    out[..., 0] = (v[..., 0] << 2) | (v[..., 1] >> 4)
+    out[..., 1] = (v[..., 1] << 4) | (v[..., 2] >> 2)
+    out[..., 2] = (v[..., 2] << 6) | v[..., 3]
+    skip = (idx.astype(np.int64) * step) % 3
+    return np.take_along_axis(out.reshape(len(idx), -1), skip[:, None] + np.arange(step), axis=1)
+
+
+class PointCloud2View:
+    """The points of one PointCloud2, decoded when asked: all of them, or only some (``points(idx)``), which on
+    a base64 message of the x, y, z, rgb layout decodes just those records (a random subset of a 640 × 360
+    cloud costs a fraction of decoding it). NaN points are kept: index i is pixel i of an organized cloud."""
+
+    def __init__(self, msg: Mapping[str, Any], what: str = "PointCloud2") -> None:
+        self.what = what
+        fields = {f["name"]: f for f in _field(msg, "fields", what)}
+        for name in ("x", "y", "z", "rgb"):
+            if name not in fields:
+                raise MessageError(f"{what}: PointCloud2 needs fields x, y, z, rgb; got {sorted(fields)}")
+        self.height, self.width = int(_field(msg, "height", what)), int(_field(msg, "width", what))
+        self.size = self.height * self.width
+        self.point_step = int(_field(msg, "point_step", what))
+        self.stamp = stamp_seconds(msg.get("header", {}))
+        self.frame_id = str(msg.get("header", {}).get("frame_id", ""))
+        big = bool(msg.get("is_bigendian"))
+        self._order = ">" if big else "<"
+        self._dtype = np.dtype({
+            "names": list(fields),
+            "formats": [self._order + _PC2_DTYPES[f["datatype"]] for f in fields.values()],
+            "offsets": [f["offset"] for f in fields.values()],
+            "itemsize": self.point_step,
+        })  # fmt: skip
+        self._xyzrgb = (
+            not big
+            and self.point_step == XYZRGB_POINT_STEP
+            and all(
+                fields[f["name"]]["offset"] == f["offset"] and fields[f["name"]]["datatype"] == _FLOAT32
+                for f in XYZRGB_FIELDS
+            )
+        )
+        data = _field(msg, "data", what)
+        self._text = data.encode("ascii") if isinstance(data, str) and self._xyzrgb else None
+        self._raw = None if self._text is not None else _bytes(data)
+        nbytes = len(self._raw) if self._raw is not None else len(self._text) // 4 * 3
+        if nbytes < self.size * self.point_step:
+            raise MessageError(
+                f"{what}: data holds {nbytes} bytes, {self.height} x {self.width} points of {self.point_step} "
+                f"need {self.size * self.point_step}"
+            )
+
+    def points(self, idx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """xyz (K, 3) float32 (NaN where the camera saw nothing) and rgb (K, 3) uint8 of points ``idx``
+        (default: all, in row-major order)."""
+        # Gathering a record from base64 costs ~8x decoding it with the rest: worth it for a few only.
+        if self._raw is None and idx is not None and 8 * len(idx) < self.size:
+            return _split_xyzrgb(_b64_records(self._text, np.asarray(idx), XYZRGB_POINT_STEP))
+        if self._raw is None:
+            self._raw = base64.b64decode(self._text)
+        raw = self._raw
+        if self._xyzrgb:
+            rec = np.frombuffer(raw, np.uint8, count=self.size * XYZRGB_POINT_STEP).reshape(
+                -1, XYZRGB_POINT_STEP
+            )
+            return _split_xyzrgb(rec if idx is None else rec[idx])
+        pts = np.frombuffer(raw, dtype=self._dtype, count=self.size)
+        pts = pts if idx is None else pts[idx]
+        xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=-1).astype(np.float32)
+        packed = np.ascontiguousarray(pts["rgb"]).astype(self._order + "f4").view(self._order + "u4")
+        rgb = np.stack([(packed >> 16) & 0xFF, (packed >> 8) & 0xFF, packed & 0xFF], axis=-1).astype(np.uint8)
+        return xyz, rgb
+
+
+def _split_xyzrgb(rec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 16) little-endian x, y, z, rgb records → xyz (K, 3) float32, rgb (K, 3) uint8 (bytes R, G, B)."""
+    xyz = np.ascontiguousarray(rec[:, :12]).view("<f4").astype(np.float32)
+    return xyz, rec[:, [14, 13, 12]]
 
 
 def decode_pointcloud2(msg: Mapping[str, Any]) -> dict[str, Any]:
     """x, y, z (float32) and the packed ``rgb`` float (0x00RRGGBB) of a PointCloud2 → xyz (N, 3) float32,
     rgb (N, 3) uint8; NaN points dropped."""
-    fields = {f["name"]: f for f in _field(msg, "fields", "PointCloud2")}
-    for name in ("x", "y", "z", "rgb"):
-        if name not in fields:
-            raise MessageError(f"PointCloud2 needs fields x, y, z, rgb; got {sorted(fields)}")
-    order = ">" if msg.get("is_bigendian") else "<"
-    dtype = np.dtype({
-        "names": list(fields),
-        "formats": [order + _PC2_DTYPES[f["datatype"]] for f in fields.values()],
-        "offsets": [f["offset"] for f in fields.values()],
-        "itemsize": int(msg["point_step"]),
-    })  # fmt: skip
-    n = int(msg["width"]) * int(msg["height"])
-    pts = np.frombuffer(_bytes(msg["data"]), dtype=dtype, count=n)
-    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=-1).astype(np.float32)
-    packed = np.ascontiguousarray(pts["rgb"]).astype(order + "f4").view(order + "u4")
-    rgb = np.stack([(packed >> 16) & 0xFF, (packed >> 8) & 0xFF, packed & 0xFF], axis=-1).astype(np.uint8)
+    view = PointCloud2View(msg)
+    xyz, rgb = view.points()
     keep = np.isfinite(xyz).all(axis=-1)
-    return {"xyz": xyz[keep], "rgb": rgb[keep], "stamp": stamp_seconds(msg.get("header", {}))}
+    return {"xyz": xyz[keep], "rgb": rgb[keep], "stamp": view.stamp}

@@ -66,6 +66,7 @@ class RosbridgeClient:
         self._ids = itertools.count()
         self.dropped_publishes = 0
         self.callback_errors = 0
+        self.bytes_received = 0  # text frames' bytes: what the subscriptions cost the link
         self.last_error: str = ""
         self.status_messages: list[Mapping[str, Any]] = []
 
@@ -100,6 +101,9 @@ class RosbridgeClient:
     def subscribe(
         self, topic: str, msg_type: str, callback: Callback, *, throttle_ms: int = 0, queue_length: int = 1
     ) -> None:
+        """Subscribe ``callback`` to ``topic``. rosbridge sends at most one message per ``throttle_ms`` (0: every
+        one) and buffers ``queue_length`` for a slow link, so 1 means the newest only. A second subscription to a
+        topic replaces the first's throttle and queue (rosbridge keeps one per client and topic)."""
         sub = _Sub(topic, msg_type, throttle_ms, queue_length)
         with self._state_lock:
             self._subs[topic] = sub
@@ -179,6 +183,7 @@ class RosbridgeClient:
             except (ConnectionClosed, OSError) as e:
                 self.last_error = f"connection to {self.url} lost: {e}"
                 return
+            self.bytes_received += len(text)
             try:
                 op = json.loads(text)
             except json.JSONDecodeError:

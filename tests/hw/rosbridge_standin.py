@@ -3,12 +3,14 @@
 It accepts ``advertise``/``publish``/``subscribe``/``unsubscribe``/``unadvertise`` like ``rosbridge_server``,
 checks every published message against the schema of its advertised type (answering ``status`` errors as
 rosbridge does), records what arrived on which topic when, publishes state messages to subscribers, and can
-drop every connection (a network loss) or refuse new ones for a while.
+drop every connection (a network loss) or refuse new ones for a while. A subscription's ``throttle_rate`` (ms)
+is honoured as rosbridge's throttle handler does: a message sooner than that after the last one sent to
+that subscriber is dropped; ``subscribe_ops`` keeps every subscribe op as sent, and ``bytes_sent`` counts the
+text frames' bytes per topic.
 """
 
 from __future__ import annotations
 
-import base64
 import collections
 import contextlib
 import json
@@ -18,7 +20,6 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
@@ -29,7 +30,9 @@ SCHEMAS: Mapping[str, Mapping[str, type | tuple[type, ...]]] = {
     msgs.JOINT_STATE: {"header": dict, "name": list, "position": list, "velocity": list, "effort": list},
     msgs.TWIST: {"linear": dict, "angular": dict},
     msgs.FLOAT32: {"data": (int, float)},
-}
+    msgs.POINTCLOUD2: {"header": dict, "height": int, "width": int, "fields": list, "is_bigendian": bool,
+                       "point_step": int, "row_step": int, "data": str, "is_dense": bool},
+}  # fmt: skip
 
 
 def schema_errors(msg_type: str, msg: Mapping[str, Any]) -> list[str]:
@@ -43,6 +46,14 @@ def schema_errors(msg_type: str, msg: Mapping[str, Any]) -> list[str]:
                 errors.append(f"{part} needs numeric x, y, z")
     if msg_type == msgs.JOINT_STATE and not all(isinstance(v, (int, float)) for v in msg.get("position", [])):
         errors.append("position must be numbers")
+    if msg_type == msgs.POINTCLOUD2 and not errors:
+        n = msg["height"] * msg["width"]
+        if msg["row_step"] != msg["point_step"] * msg["width"] or len(msg["data"]) != 4 * -(
+            -n * msg["point_step"] // 3
+        ):
+            errors.append(
+                f"data/row_step do not hold {msg['height']} x {msg['width']} points of {msg['point_step']} bytes"
+            )
     return errors
 
 
@@ -54,6 +65,8 @@ class RosbridgeStandIn:
         self.lock = threading.Lock()
         self.adverts: dict[str, dict[str, Any]] = {}
         self.subs: dict[str, str] = {}
+        self.subscribe_ops: dict[str, dict[str, Any]] = {}
+        self.bytes_sent: dict[str, int] = collections.defaultdict(int)
         self.received: dict[str, list[tuple[float, dict[str, Any]]]] = collections.defaultdict(list)
         self.errors: list[str] = []
         self.connections_accepted = 0
@@ -83,12 +96,21 @@ class RosbridgeStandIn:
         """Send ``msg`` to every client subscribed to ``topic``; returns how many got it."""
         text = json.dumps({"op": "publish", "topic": topic, "msg": msg})
         n = 0
+        now = time.monotonic()
         with self.lock:
-            conns = [c for c in self._conns if topic in c.subs]  # type: ignore[attr-defined]
+            conns = []
+            for c in self._conns:
+                throttle_s = c.subs.get(topic)  # type: ignore[attr-defined]
+                if throttle_s is None or now - c.last_sent.get(topic, -1e9) < throttle_s:  # type: ignore[attr-defined]
+                    continue
+                c.last_sent[topic] = now  # type: ignore[attr-defined]
+                conns.append(c)
         for c in conns:
             try:
                 c.send(text)
                 n += 1
+                with self.lock:
+                    self.bytes_sent[topic] += len(text)
             except ConnectionClosed:
                 pass
         return n
@@ -116,7 +138,8 @@ class RosbridgeStandIn:
         with self.lock:
             if time.monotonic() < self._refuse_until:
                 return
-            ws.subs = set()  # type: ignore[attr-defined]
+            ws.subs = {}  # type: ignore[attr-defined]  # topic -> throttle (s)
+            ws.last_sent = {}  # type: ignore[attr-defined]
             self._conns.add(ws)
             self.connections_accepted += 1
         try:
@@ -145,10 +168,11 @@ class RosbridgeStandIn:
         elif kind == "subscribe":
             with self.lock:
                 self.subs[topic] = op.get("type", "")
-                ws.subs.add(topic)  # type: ignore[attr-defined]
+                self.subscribe_ops[topic] = dict(op)
+                ws.subs[topic] = float(op.get("throttle_rate", 0)) / 1e3  # type: ignore[attr-defined]
         elif kind == "unsubscribe":
             with self.lock:
-                ws.subs.discard(topic)  # type: ignore[attr-defined]
+                ws.subs.pop(topic, None)  # type: ignore[attr-defined]
         elif kind == "publish":
             with self.lock:
                 advert = self.adverts.get(topic)
@@ -177,21 +201,4 @@ def odometry(position: Any, quat_xyzw: Any, lin: Any, ang: Any, t: float) -> dic
         "pose": {"pose": {"position": xyz(position), "orientation": dict(zip("xyzw", map(float, quat_xyzw)))},
                  "covariance": [0.0] * 36},
         "twist": {"twist": {"linear": xyz(lin), "angular": xyz(ang)}, "covariance": [0.0] * 36},
-    }  # fmt: skip
-
-
-def pointcloud2(xyz: np.ndarray, rgb: np.ndarray, t: float, frame_id: str = "base_link") -> dict[str, Any]:
-    """The fusion node's PointCloud2 (x, y, z float32 + rgb packed 0x00RRGGBB as float32), base64 data."""
-    n = len(xyz)
-    rec = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
-    rec["x"], rec["y"], rec["z"] = np.asarray(xyz, np.float32).T
-    c = np.asarray(rgb, np.uint32)
-    rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
-    fields = [
-        {"name": k, "offset": 4 * i, "datatype": 7, "count": 1} for i, k in enumerate(("x", "y", "z", "rgb"))
-    ]
-    return {
-        "header": msgs.header(t, frame_id=frame_id), "height": 1, "width": n, "fields": fields,
-        "is_bigendian": False, "point_step": 16, "row_step": 16 * n, "is_dense": True,
-        "data": base64.b64encode(rec.tobytes()).decode("ascii"),
     }  # fmt: skip
