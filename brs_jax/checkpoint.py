@@ -189,6 +189,16 @@ class CheckpointStore:
         )
         return self.restore_arrays(step, {name: target})[name]
 
+    def saved_metrics(self) -> dict[int, tuple[float, dict[str, float]]]:
+        """The validation metrics saved with each checkpoint, by step: (save time, {name: value})."""
+        out = {}
+        for step in self.all_steps():
+            metrics = self._mngr.metrics(step)
+            if metrics:
+                t = (self.directory / str(step)).stat().st_mtime
+                out[step] = (t, {k: float(v) for k, v in metrics.items()})
+        return out
+
     def read_json(self, step: int, name: str) -> Any:
         self._check_step(step)
         if not self.has_item(step, name):

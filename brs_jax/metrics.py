@@ -48,12 +48,72 @@ def read_csv(path: str | Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _csv_text(rows: list[list[str]]) -> str:
+    text = io.StringIO()
+    w = csv.writer(text)
+    w.writerow(CSV_HEADER)
+    w.writerows(rows)
+    return text.getvalue()
+
+
+def _valid_row(row: list[str]) -> bool:
+    if len(row) != len(CSV_HEADER) or not row[2]:
+        return False
+    try:
+        int(row[0]), float(row[1]), float(row[3])
+    except ValueError:
+        return False
+    return True
+
+
+# Metrics a checkpoint holds (its validation metrics), by step: (wall time of the save, {name: value}).
+SavedMetrics = Mapping[int, tuple[float, Mapping[str, float]]]
+
+
+def repair_csv(path: str | Path, start_step: int, saved: SavedMetrics | None = None) -> str:
+    """Make ``path`` a well-formed ``metrics.csv`` holding only the rows of steps ≤ ``start_step`` (the
+    checkpoint a run resumes from), whatever a killed run left: no file or a 0-byte one (killed before the
+    first row), a missing header, a half-written last line, unreadable lines. Rows of ``saved`` (the
+    checkpoints' metrics) that the file lacks are put back. Rewritten atomically, and only when something
+    changes; returns what was repaired ("" if nothing)."""
+    path = Path(path)
+    existed = path.exists()
+    text = path.read_bytes().decode("utf-8", errors="replace") if existed else ""
+    lines = text.splitlines()
+    header = lines[:1] == [",".join(CSV_HEADER)]
+    body = lines[1:] if header else lines
+    partial = (
+        body[-1:] if text and not text.endswith("\n") else []
+    )  # cut short by a kill: so may its value be
+    rows = list(csv.reader(body[: len(body) - len(partial)]))
+    valid = [r for r in rows if _valid_row(r)]
+    kept = [r for r in valid if int(r[0]) <= start_step]
+    have = {(int(r[0]), r[2]) for r in kept}
+    restored = [[str(step), f"{t:.3f}", name, repr(float(v))]
+                for step, (t, metrics) in sorted((saved or {}).items()) if step <= start_step
+                for name, v in metrics.items() if (step, name) not in have]  # fmt: skip
+    done = []
+    if existed and not header:
+        done.append("added the missing header" + (" to the empty file" if not text else ""))
+    if partial or len(valid) < len(rows):
+        done.append(f"dropped {len(partial) + len(rows) - len(valid)} unreadable or half-written line(s)")
+    if len(kept) < len(valid):
+        done.append(f"dropped {len(valid) - len(kept)} row(s) after step {start_step}")
+    if restored:
+        done.append(f"restored {len(restored)} row(s) from the checkpoints")
+    if done or not existed:
+        merged = sorted(kept + restored, key=lambda r: int(r[0]))  # stable: a step's rows keep their order
+        write_text_atomic(path, _csv_text(merged))
+    return "; ".join(done)
+
+
 class MetricsWriter:
     """Progress bar + TensorBoard + CSV for one run.
 
     Steps count completed optimizer updates (the number a checkpoint is named by). On resume from step ``k``
     the rows and events of steps after ``k`` that the interrupted run had written are dropped, so the logs
-    read like one uninterrupted run.
+    read like one uninterrupted run; a CSV a kill left damaged is repaired (:func:`repair_csv`), with the
+    checkpoints' ``saved_metrics`` put back where its rows were lost.
     """
 
     def __init__(
@@ -63,6 +123,7 @@ class MetricsWriter:
         start_step: int,
         total_steps: int,
         enabled: bool = True,
+        saved_metrics: SavedMetrics | None = None,
     ) -> None:
         self.enabled = enabled
         self.workdir = Path(workdir)
@@ -74,12 +135,11 @@ class MetricsWriter:
         from tensorboardX import SummaryWriter
 
         self._csv_path = self.workdir / CSV_NAME
-        self._truncate_csv(start_step)
-        new = not self._csv_path.exists()
+        # The header is on disk before anything can be appended: a run killed at any moment (even while its
+        # first step compiles) leaves a file a resume reads.
+        repaired = repair_csv(self._csv_path, start_step, saved_metrics)
         self._csv_file = open(self._csv_path, "a", newline="")  # noqa: SIM115 - closed in close()
         self._csv = csv.writer(self._csv_file)
-        if new:
-            self._csv.writerow(CSV_HEADER)
         # purge_step hides events of steps >= start_step + 1 left behind by an interrupted run.
         self._tb = SummaryWriter(str(self.workdir), purge_step=start_step + 1 if start_step else None)
         self._bar = tqdm.tqdm(
@@ -91,19 +151,8 @@ class MetricsWriter:
             mininterval=0.5 if sys.stderr.isatty() else 30.0,  # a log file gets a line every 30 s
             smoothing=0.1,
         )
-
-    def _truncate_csv(self, start_step: int) -> None:
-        if not self._csv_path.exists():
-            return
-        rows = read_csv(self._csv_path)
-        kept = [r for r in rows if int(r["step"]) <= start_step]
-        if len(kept) == len(rows):
-            return
-        text = io.StringIO()
-        w = csv.DictWriter(text, fieldnames=CSV_HEADER)
-        w.writeheader()
-        w.writerows(kept)
-        write_text_atomic(self._csv_path, text.getvalue())
+        if repaired:
+            self.message(f"{self._csv_path}: {repaired}")
 
     def write(self, step: int, metrics: Mapping[str, float]) -> None:
         """Log scalar metrics of ``step`` to TensorBoard and the CSV."""

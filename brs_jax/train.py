@@ -543,7 +543,10 @@ def train(
             validator = _Validator(cfg, mesh, norm_stats, state.rng)
             cleanup.callback(validator.close)
 
-        writer = MetricsWriter(workdir, start_step=start, total_steps=tc.num_steps, enabled=primary)
+        saved = store.saved_metrics() if primary and latest is not None else None  # to repair a damaged CSV
+        writer = MetricsWriter(
+            workdir, start_step=start, total_steps=tc.num_steps, enabled=primary, saved_metrics=saved
+        )
         cleanup.callback(writer.close)
         if primary:
             write_config(workdir, cfg)
@@ -689,7 +692,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    # Intermixed: overrides may come before, between and after the flags (e.g. after --resume).
+    args = build_parser().parse_intermixed_args(argv)
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     from absl import logging as absl_logging

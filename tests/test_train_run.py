@@ -29,7 +29,7 @@ from brs_jax import diffusion, networks
 from brs_jax.checkpoint import CheckpointStore, load_bundle
 from brs_jax.data.synthetic import write_synthetic_training_file
 from brs_jax.export import main as export_main
-from brs_jax.metrics import read_csv
+from brs_jax.metrics import CSV_HEADER, read_csv, repair_csv
 from brs_jax.train import build_parser
 from brs_jax.train import main as train_main
 
@@ -254,6 +254,68 @@ def test_resume_after_sigkill_is_bitwise_exact(full_run, killed_and_resumed):
     # The logs read like one run: the lost step 3 is logged once, by the resumed process.
     rows = [(r["name"], int(r["step"])) for r in read_csv(run["workdir"] / "metrics.csv")]
     assert [s for name, s in rows if name == "train/loss"] == [1, 2, 3, 4, 5]
+
+
+def test_sigkill_at_the_first_compile_then_two_resumes_is_bitwise_exact(full_run, data, tmp_path):
+    """Killed while its first train step compiles (an empty compilation cache makes that take seconds): no
+    checkpoint and no metrics row yet. A run once left a 0-byte metrics.csv there, and every later --resume
+    failed with KeyError: 'step'. Then resumed twice, the second time from a checkpoint, with overrides on
+    both sides of --resume."""
+    workdir, log = tmp_path / "run", tmp_path / "stderr.txt"
+    env = _env(BRS_JAX_CACHE_DIR=str(tmp_path / "empty_xla_cache"))
+    with log.open("w") as err:
+        proc = subprocess.Popen(_cmd(data, workdir), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        deadline = time.monotonic() + 240
+        while not (workdir / "metrics.csv").exists():  # created right before the first step compiles
+            assert proc.poll() is None, f"trainer exited early: {log.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, "the run never created its metrics.csv"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert _steps(workdir) == [] and read_csv(workdir / "metrics.csv") == []
+    first = _cmd(data, workdir, "train.num_steps=2")
+    first = [*first[:-1], "--resume", first[-1]]  # an override after --resume, others before it
+    r = _run(first)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _steps(workdir) == [2] and "resuming" not in r.stderr  # nothing to resume: it starts afresh
+    r = _run(_cmd(data, workdir, resume=True))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resuming" in r.stderr and _steps(workdir) == [2, 4]
+    for item in ("params", "train_state"):
+        _assert_bitwise_equal(_arrays(workdir, 4, item), _arrays(full_run["workdir"], 4, item))
+    rows = [(r["name"], int(r["step"])) for r in read_csv(workdir / "metrics.csv")]
+    assert [s for name, s in rows if name == "train/loss"] == [1, 2, 3, 4]
+    assert [s for name, s in rows if name == "val/l1"] == [2, 4]
+
+
+def test_a_damaged_metrics_csv_is_repaired_on_resume_and_lost_rows_come_back_from_checkpoints(tmp_path):
+    path, header = tmp_path / "metrics.csv", ",".join(CSV_HEADER)
+    rows = "1,10.000,train/loss,2.5\r\n2,11.000,train/loss,2.25\r\n2,11.000,val/l1,0.5\r\n3,12.000,train/loss,2.0\r\n"
+    saved = {2: (11.0, {"val/l1": 0.5}), 4: (13.0, {"val/l1": 0.25})}
+    cases = {
+        "empty": b"",
+        "headerless": rows.encode(),
+        "truncated": (header + "\r\n" + rows + "4,13.0").encode(),
+        "garbled": (header + "\r\n" + rows[:30] + "\x00\xff,\r\n" + rows[30:]).encode(),
+    }
+    for case, content in cases.items():
+        path.write_bytes(content)
+        done = repair_csv(path, 2, saved)
+        got = [(r["step"], r["name"], r["value"]) for r in read_csv(path)]
+        if case == "empty":
+            assert got == [("2", "val/l1", "0.5")] and "restored 1 row" in done, (case, done)
+        else:
+            assert got[-1] == ("2", "val/l1", "0.5") and len(got) >= 2 and done, (case, got, done)
+            assert all(int(step) <= 2 for step, _, _ in got), case
+        assert repair_csv(path, 2, saved) == ""  # repaired once: nothing left to do
+    path.unlink()
+    assert (
+        repair_csv(path, 0) == "" and path.read_bytes() == f"{header}\r\n".encode()
+    )  # a new run: the header only
 
 
 def test_ctrl_c_saves_a_checkpoint_before_exiting(killed_and_resumed):
