@@ -21,6 +21,7 @@ import msgpack
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.observation import PHYSICAL_RANGES
 
 PROTOCOL_VERSION = 1
 
@@ -46,36 +47,6 @@ INTERNAL = "internal"  # the server failed (a bug); the request may be retried
 MAX_SESSION_CHARS = 128
 MAX_ID = 2**63 - 1
 MAX_ARM_COLUMNS = 64  # arms may carry extra columns (the reference reads the first 6)
-
-# Physical ranges of the proprioception, from ``layout``, widened by a margin. The check rejects readings no
-# R1 can produce (a glitch, degrees sent as radians, garbage such as 2e38), never a real one: encoders read a
-# few hundredths of a radian past the URDF limits (calibration offsets, the simulator's soft joint limits),
-# so 0.2 rad (11.5°) is far outside what a joint reaches and still far inside a unit error (a 1 rad reading
-# in degrees is 57). Odometry differentiates wheel encoders and spikes past the base's velocity limits on
-# wheel slip, hence half the limit again; strokes get 10 mm on their 0–100 mm range (sensor offsets).
-JOINT_MARGIN_RAD = 0.2
-BASE_VEL_MARGIN = 0.5  # fraction of layout.BASE_VEL_LIMIT
-GRIPPER_MARGIN_MM = 10.0
-
-
-def _widen(low: tuple[float, ...], high: tuple[float, ...], margin: float) -> tuple[np.ndarray, np.ndarray]:
-    return np.asarray(low, np.float64) - margin, np.asarray(high, np.float64) + margin
-
-
-_VEL = np.asarray(layout.BASE_VEL_LIMIT, np.float64) * (1.0 + BASE_VEL_MARGIN)
-_STROKE = _widen((layout.GRIPPER_STROKE_RANGE[0],), (layout.GRIPPER_STROKE_RANGE[1],), GRIPPER_MARGIN_MM)
-# key -> (low, high, unit, where the range comes from), the bounds per column.
-PHYSICAL_RANGES: dict[str, tuple[np.ndarray, np.ndarray, str, str]] = {
-    "odom/base_velocity": (-_VEL, _VEL, "m/s, m/s, rad/s", f"±{1 + BASE_VEL_MARGIN} × layout.BASE_VEL_LIMIT {layout.BASE_VEL_LIMIT}"),
-    "qpos/torso": (*_widen(layout.TORSO_LOW, layout.TORSO_HIGH, JOINT_MARGIN_RAD), "rad",
-                   f"layout.TORSO_LOW/HIGH ± {JOINT_MARGIN_RAD} rad"),
-    "qpos/left_arm": (*_widen(layout.ARM_LOW, layout.ARM_HIGH, JOINT_MARGIN_RAD), "rad",
-                      f"layout.ARM_LOW/HIGH ± {JOINT_MARGIN_RAD} rad"),
-    "qpos/right_arm": (*_widen(layout.ARM_LOW, layout.ARM_HIGH, JOINT_MARGIN_RAD), "rad",
-                       f"layout.ARM_LOW/HIGH ± {JOINT_MARGIN_RAD} rad"),
-    "qpos/left_gripper": (*_STROKE, "mm", f"layout.GRIPPER_STROKE_RANGE ± {GRIPPER_MARGIN_MM} mm"),
-    "qpos/right_gripper": (*_STROKE, "mm", f"layout.GRIPPER_STROKE_RANGE ± {GRIPPER_MARGIN_MM} mm"),
-}  # fmt: skip
 
 # Wire dtype names. Byte order is always little-endian.
 _DTYPES: dict[str, np.dtype] = {
@@ -309,17 +280,15 @@ def _float(field: str, a: np.ndarray, shape_text: str) -> np.ndarray:
 
 
 def _in_range(field: str, key: str, a: np.ndarray) -> np.ndarray:
-    """``a`` if every value lies in the key's physical range (:data:`PHYSICAL_RANGES`), else the error."""
-    low, high, unit, source = PHYSICAL_RANGES[key]
-    flat = a.reshape(-1)
-    bad = (flat < low) | (flat > high)
-    if bad.any():
-        i = int(np.argmax(bad))
-        index = (i,) if a.ndim else ()
+    """``a`` if every value lies in the key's physical range (``observation.PHYSICAL_RANGES``), else the
+    error naming the key, the first bad value and the range."""
+    r = PHYSICAL_RANGES[key]
+    bad = r.outside(a)
+    if bad is not None:
+        count, index, value = bad
         raise ProtocolError(
-            BAD_OBSERVATION, field, f"{int(bad.sum())} value(s) outside the robot's range; {flat[i]:.6g} at "
-            f"index {index} is not in [{low[i]:.4g}, {high[i]:.4g}] {unit} ({source}); check the units and "
-            "the joint order"
+            BAD_OBSERVATION, field, f"{count} value(s) outside the robot's range; {value:.6g} at index {index} "
+            f"is not in {r.bounds(index)}; check the units and the joint order"
         )  # fmt: skip
     return a
 
@@ -327,7 +296,7 @@ def _in_range(field: str, key: str, a: np.ndarray) -> np.ndarray:
 def validate_observation(raw: Mapping[str, Any], spec: ObsSpec) -> dict[str, np.ndarray]:
     """Check one raw observation step (§1) and return it in canonical form: float32 (float16/64 are
     converted), arms cut to 6 columns, grippers as () scalars, the cloud's mask as bool. Proprioception
-    must lie in the robot's physical ranges (:data:`PHYSICAL_RANGES`). Raises :class:`ProtocolError`
+    must lie in the robot's physical ranges (``observation.PHYSICAL_RANGES``). Raises :class:`ProtocolError`
     naming the key (``obs/<key>``), what was expected and what came."""
     if not isinstance(raw, Mapping):
         raise ProtocolError(BAD_OBSERVATION, "obs", f"expected a dict of arrays, got {type(raw).__name__}")

@@ -17,6 +17,7 @@ import msgpack
 import numpy as np
 
 from brs_jax import layout, protocol
+from brs_jax.observation import PHYSICAL_RANGES
 
 _F32_MAX = float(np.finfo(np.float32).max)
 
@@ -75,7 +76,7 @@ def fuzz_messages(
 
     def out_of_range() -> FuzzMessage:
         obs, k = base(), str(rng.choice(prop))
-        lo, hi, _, _ = protocol.PHYSICAL_RANGES[k]
+        lo, hi = PHYSICAL_RANGES[k].low, PHYSICAL_RANGES[k].high
         a = np.array(obs[k], np.float32).reshape(-1)
         i = int(rng.integers(len(a)))
         a[i] = _huge(rng) if rng.random() < 0.5 else _pick(rng, [hi[i] + 0.05, lo[i] - 0.05])
@@ -181,7 +182,7 @@ def fuzz_messages(
     def valid_extreme() -> FuzzMessage:
         obs = base()
         for k in prop:  # every value just inside the edge of its accepted range
-            lo, hi, _, _ = protocol.PHYSICAL_RANGES[k]
+            lo, hi = PHYSICAL_RANGES[k].low, PHYSICAL_RANGES[k].high
             edge = np.where(rng.random(lo.shape) < 0.5, lo + 1e-3, hi - 1e-3).astype(np.float32)
             obs[k] = edge.reshape(np.shape(obs[k]))
         xyz = obs[layout.POINTCLOUD_XYZ]

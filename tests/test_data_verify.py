@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
 
+from brs_jax import layout
 from brs_jax.data import (
     DataConfig,
     DataError,
@@ -152,3 +155,73 @@ def test_mixed_modalities_and_bad_task_attribute(tmp_path):
         f.attrs[keys.ATTR_TASK_SPEC] = '{"pcd_x_range": [0, 1]}'
     p = _only(verify_files([str(b)]))
     assert p.key == "@" + keys.ATTR_TASK_SPEC and "TaskSpec" in p.found
+
+
+def _corrupt_object_header(path, key):
+    """Overwrite the object header of ``key`` (found with h5py's low-level API) in a file written by the
+    project's writer: what a disk or a copy gone wrong does to one dataset."""
+    with h5py.File(path, "r") as f:
+        addr = h5py.h5o.get_info(f[key].id).addr
+    raw = bytearray((path).read_bytes())
+    raw[addr : addr + 16] = b"\xff" * 16
+    path.write_bytes(bytes(raw))
+
+
+def _problem(path, episode, key, severity="error"):
+    p = _only(verify_files([str(path)]), severity)
+    assert (p.file, p.episode, p.key) == (str(path), episode, key), str(p)
+    return p
+
+
+def test_corrupt_header_huge_values_and_empty_clouds_are_named_by_file_episode_and_key(tmp_path, capsys):
+    from brs_jax.train import main as train_main
+
+    corrupt, huge, empty = tmp_path / "corrupt.hdf5", tmp_path / "huge.hdf5", tmp_path / "empty_clouds.hdf5"
+    write_training_file(corrupt, [_good(0), _good(1)])
+    _corrupt_object_header(corrupt, "demo_1/action/torso")
+    torso = _good()[keys.ACTION["torso"]].copy()
+    torso[3, 1] = 3e38  # finite: passes a NaN/inf check, overflows float32 normalisation
+    _write(huge, action__torso=torso)
+    mask = _good()[keys.PCD_MASK]
+    _write(empty, **{keys.PCD_MASK.replace("/", "__"): np.zeros_like(mask)})
+
+    p = _problem(corrupt, "demo_1", "action/torso")
+    assert "bad object header" in p.found and "corrupt" in p.found
+    p = _problem(huge, "demo_0", "action/torso")
+    assert "3e+38 at step 3" in p.found and "rad" in p.expected
+    p = _problem(empty, "demo_0", keys.PCD_MASK)
+    assert "all 6 frames are padding only" in p.found
+
+    expected = {
+        corrupt: "demo_1 [action/torso]",
+        huge: "demo_0 [action/torso]",
+        empty: f"demo_0 [{keys.PCD_MASK}]",
+    }
+    for path, where in expected.items():
+        cfg = DataConfig(paths=(str(path),), task=synthetic.SYNTHETIC_TASK, num_points=5,
+                         cache_dir=str(tmp_path / "c"), progress=False)  # fmt: skip
+        with pytest.raises(DataError) as err:
+            TrainLoader(cfg, 2)
+        assert f"{path}:{where}" in str(err.value)
+        workdir = tmp_path / f"run_{path.stem}"
+        argv = ["--config", str(Path(__file__).parents[1] / "configs" / "smoke.py"), "--workdir", str(workdir), f"data.paths=('{path}',)",
+                f"data.cache_dir={tmp_path / 'c'}"]  # fmt: skip
+        assert train_main(argv) == 1
+        err = capsys.readouterr().err
+        assert f"{path}:{where}" in err and "Traceback" not in err
+
+
+def test_some_empty_clouds_and_values_just_past_a_limit_are_warnings(tmp_path):
+    ep = _good()
+    ep[keys.PCD_MASK] = ep[keys.PCD_MASK].copy()
+    ep[keys.PCD_MASK][[1, 4]] = False
+    arm = ep[keys.joint_state("left_arm")].copy()
+    arm[2, 1] = layout.ARM_HIGH[1] + 0.5  # past the limit and its margin, but a joint reading
+    ep[keys.joint_state("left_arm")] = arm
+    path = tmp_path / "w.hdf5"
+    write_training_file(path, [ep])
+    problems = verify_files([str(path)])
+    assert {p.severity for p in problems} == {"warning"}, [str(p) for p in problems]
+    found = {p.key: p.found for p in problems}
+    assert found[keys.PCD_MASK] == "2 of 6 frames are padding only, the first at step 1"
+    assert "3.72" in found[keys.joint_state("left_arm")] and "step 2" in found[keys.joint_state("left_arm")]

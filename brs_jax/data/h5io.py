@@ -29,6 +29,56 @@ class DataError(ValueError):
     """Bad or unreadable data: the message names the file, the key, what was expected and what was found."""
 
 
+class DataReadError(DataError):
+    """h5py could not read an object of a file (a corrupt object header, a damaged chunk): names the file,
+    the episode (the ``demo_*`` group, "" for a recording) and the key that failed."""
+
+    def __init__(self, file: str, episode: str, key: str, cause: BaseException) -> None:
+        self.file, self.episode, self.key, self.cause = file, episode, key, cause
+        where = f"{file}:{episode}" if episode else file
+        super().__init__(
+            f"{where} [{key or '/'}]: unreadable ({type(cause).__name__}: {cause}); the file is corrupt: "
+            "copy or record it again, or leave it out of data.paths"
+        )
+
+
+# What h5py raises for damaged files, depending on where the damage is: KeyError (opening an object),
+# RuntimeError (iterating a group), OSError (reading data), ValueError/TypeError (a garbled datatype).
+_H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
+
+
+def _locate(name: str) -> tuple[str, str]:
+    """An object's absolute HDF5 name → (episode: its ``demo_*`` group or "" for a recording, key in it)."""
+    parts = name.strip("/").split("/")
+    if parts[0].startswith(keys.DEMO_PREFIX):
+        return parts[0], "/".join(parts[1:])
+    return "", "/".join(parts)
+
+
+@contextlib.contextmanager
+def reading(file: str, episode: str = "", key: str = "") -> Iterator[None]:
+    """Turn h5py's errors inside the block into a :class:`DataReadError` naming file, episode and key."""
+    try:
+        yield
+    except DataError:
+        raise
+    except _H5_ERRORS as e:
+        raise DataReadError(file, episode, key, e) from e
+
+
+def read_object(group: h5py.Group, key: str) -> h5py.Group | h5py.Dataset:
+    """``group[key]``, or a :class:`DataReadError` naming the file, the episode and the key."""
+    with reading(group.file.filename, *_locate(f"{group.name}/{key}")):
+        return group[key]
+
+
+def read_values(group: h5py.Group, key: str) -> np.ndarray:
+    """All of dataset ``group[key]`` as numpy, or a :class:`DataReadError` naming file, episode and key."""
+    d = read_object(group, key)
+    with reading(group.file.filename, *_locate(d.name)):
+        return d[()]
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeRef:
     """Where one episode lives: a ``demo_i`` group of a training file, or a whole recording (``group == ""``)."""
@@ -187,8 +237,9 @@ def _demo_sort_key(name: str) -> tuple[int, str]:
 
 def demo_names(f: h5py.File) -> list[str]:
     """``demo_*`` groups in numeric order (demo_2 before demo_10)."""
-    names = [n for n in f if n.startswith(keys.DEMO_PREFIX) and isinstance(f[n], h5py.Group)]
-    return sorted(names, key=_demo_sort_key)
+    with reading(f.filename):
+        names = [n for n in f if n.startswith(keys.DEMO_PREFIX)]  # link names: no object opened yet
+    return sorted((n for n in names if isinstance(read_object(f, n), h5py.Group)), key=_demo_sort_key)
 
 
 def detect_layout(f: h5py.File) -> str | None:
@@ -203,7 +254,8 @@ def detect_layout(f: h5py.File) -> str | None:
 def episode_length(group: h5py.Group) -> int:
     """T of an episode: the most common first-axis length of its datasets (the longest on a tie), so that one
     truncated stream is reported as the odd one out rather than making every other stream look wrong."""
-    lengths = [group[n].shape[0] for n in dataset_names(group) if group[n].ndim >= 1]
+    shapes = [read_object(group, n).shape for n in dataset_names(group)]
+    lengths = [shape[0] for shape in shapes if len(shape) >= 1]
     if not lengths:
         return 0
     values, counts = np.unique(lengths, return_counts=True)
@@ -211,14 +263,26 @@ def episode_length(group: h5py.Group) -> int:
 
 
 def dataset_names(group: h5py.Group) -> list[str]:
-    """Every dataset below ``group`` as a relative path, in HDF5 order."""
+    """Every dataset below ``group`` as a relative path, in HDF5 order (as ``visititems``). Each object is
+    opened on its own, so that a damaged one raises a :class:`DataReadError` naming its key."""
     out: list[str] = []
-    group.visititems(lambda name, obj: out.append(name) if isinstance(obj, h5py.Dataset) else None)
+
+    def walk(g: h5py.Group, prefix: str) -> None:
+        with reading(group.file.filename, *_locate(g.name)):
+            names = list(g)  # link names live in the group: readable even when a child's header is not
+        for name in names:
+            obj = read_object(g, name)
+            if isinstance(obj, h5py.Group):
+                walk(obj, f"{prefix}{name}/")
+            elif isinstance(obj, h5py.Dataset):
+                out.append(f"{prefix}{name}")
+
+    walk(group, "")
     return out
 
 
 def open_group(f: h5py.File, ref: EpisodeRef) -> h5py.Group:
-    return f[ref.group] if ref.group else f
+    return read_object(f, ref.group) if ref.group else f
 
 
 def list_episodes(path: str | os.PathLike) -> list[EpisodeRef]:
@@ -228,7 +292,9 @@ def list_episodes(path: str | os.PathLike) -> list[EpisodeRef]:
         with h5py.File(path, "r") as f:
             layout_ = detect_layout(f)
             if layout_ == keys.TRAINING:
-                return [EpisodeRef(path, n, layout_, episode_length(f[n])) for n in demo_names(f)]
+                return [
+                    EpisodeRef(path, n, layout_, episode_length(read_object(f, n))) for n in demo_names(f)
+                ]
             if layout_ == keys.RECORDING:
                 return [EpisodeRef(path, "", layout_, episode_length(f))]
     except OSError as e:
@@ -247,11 +313,14 @@ def read_episode(ref: EpisodeRef, names: Sequence[str] | None = None) -> Episode
         for n in wanted:
             if n not in g:
                 raise DataError(f"{ref.name}: missing key {n!r}")
-            out[n] = g[n][()]
+            out[n] = read_values(g, n)
         return out
 
 
 def read_attrs(path: str | os.PathLike, group: str = "") -> dict[str, Any]:
     """Attributes of the root (``group=""``) or of a demo group, as plain Python/numpy values."""
-    with h5py.File(os.fspath(path), "r") as f:
-        return dict((f[group] if group else f).attrs)
+    path = os.fspath(path)
+    with h5py.File(path, "r") as f:
+        obj = read_object(f, group) if group else f
+        with reading(path, group, "@attrs"):
+            return dict(obj.attrs)

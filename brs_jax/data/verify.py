@@ -2,8 +2,10 @@
 expected and what was found.
 
 ``verify_files`` is what ``python -m brs_jax.data verify`` prints and what the training loader runs before it
-builds anything, so training never starts on bad data silently. The cheap mode reads structure, shapes,
-dtypes and the low-dimensional values (NaN/inf); ``deep=True`` also scans every point cloud for NaN/inf.
+builds anything, so training never starts on bad data silently. The cheap mode opens every object (a corrupt
+header is named by its key), reads structure, shapes, dtypes, the low-dimensional values (NaN/inf, and the
+robot's physical ranges of ``brs_jax.observation``) and the point clouds' padding masks (episodes without a
+single real point); ``deep=True`` also scans every point cloud for NaN/inf.
 """
 
 from __future__ import annotations
@@ -18,8 +20,19 @@ import numpy as np
 
 from brs_jax import layout
 from brs_jax.data import keys
-from brs_jax.data.h5io import DataError, dataset_names, demo_names, detect_layout, episode_length
+from brs_jax.data.h5io import (
+    DataError,
+    DataReadError,
+    dataset_names,
+    demo_names,
+    detect_layout,
+    episode_length,
+    read_object,
+    read_values,
+    reading,
+)
 from brs_jax.data.taskspec import task_spec_from_json
+from brs_jax.observation import PHYSICAL_RANGES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,24 +73,31 @@ class _Spec:
     trailing: tuple[_Dim, ...]
     kind: Literal["float", "uint8", "bool"] = "float"
     scalar_ok: bool = False  # grippers: (T,) or (T, 1)
+    physical: str = ""  # the proprioception key whose physical range the values must lie in
 
 
+# Values beyond the physical range by more than this many times its width are no reading or command of that
+# joint at all (garbage, other units, 3e38): an error. Values just beyond the range are a warning (a real
+# recording may hold a few, e.g. JoyLo targets past a joint limit that the robot clips).
+_GARBAGE_SPANS = 1.0
+_ACTION_PHYSICAL = {"mobile_base": "odom/base_velocity", **{k: f"qpos/{k}" for k in layout.ACTION_KEYS[1:]}}
 _LOWDIM_SPECS = (
-    _Spec(keys.joint_state("left_arm"), (("min", 6),)),
-    _Spec(keys.joint_state("right_arm"), (("min", 6),)),
-    _Spec(keys.joint_state("torso"), (("min", 4),)),
-    _Spec(keys.gripper_state("left_gripper"), (), scalar_ok=True),
-    _Spec(keys.gripper_state("right_gripper"), (), scalar_ok=True),
+    _Spec(keys.joint_state("left_arm"), (("min", 6),), physical="qpos/left_arm"),
+    _Spec(keys.joint_state("right_arm"), (("min", 6),), physical="qpos/right_arm"),
+    _Spec(keys.joint_state("torso"), (("min", 4),), physical="qpos/torso"),
+    _Spec(keys.gripper_state("left_gripper"), (), scalar_ok=True, physical="qpos/left_gripper"),
+    _Spec(keys.gripper_state("right_gripper"), (), scalar_ok=True, physical="qpos/right_gripper"),
     *(
         _Spec(
             keys.ACTION[k],
             () if layout.ACTION_DIMS[k] == 1 else (("min", layout.ACTION_DIMS[k]),),
             scalar_ok=layout.ACTION_DIMS[k] == 1,
+            physical=_ACTION_PHYSICAL[k],
         )
         for k in layout.ACTION_KEYS
     ),
 )
-_ODOM_TRAINING = _Spec(keys.ODOM_BASE_VELOCITY, (3,))
+_ODOM_TRAINING = _Spec(keys.ODOM_BASE_VELOCITY, (3,), physical="odom/base_velocity")
 _ODOM_RAW = (_Spec(keys.ODOM_LINEAR_VELOCITY, (3,)), _Spec(keys.ODOM_ANGULAR_VELOCITY, (3,)))
 _PCD_SPECS = (
     _Spec(keys.PCD_XYZ, ("N", 3)),
@@ -135,11 +155,12 @@ class _EpisodeChecker:
         self.problems.append(Problem(self.file, key, expected, found, self.episode, severity))  # type: ignore[arg-type]
 
     def check_spec(self, spec: _Spec, *, values: bool) -> bool:
-        """Shape/dtype of one key (and NaN/inf if ``values``). False if the key is unusable."""
-        if spec.key not in self.g or not isinstance(self.g[spec.key], h5py.Dataset):
+        """Shape/dtype of one key (and NaN/inf and the physical range if ``values``). False if the key is
+        unusable."""
+        if spec.key not in self.g or not isinstance(read_object(self.g, spec.key), h5py.Dataset):
             self.add(spec.key, f"dataset of shape {_fmt_trailing(spec)}", "missing key")
             return False
-        d = self.g[spec.key]
+        d = read_object(self.g, spec.key)
         shape, ok = d.shape, True
         trailing = shape[1:]
         if spec.scalar_ok and trailing == (1,):
@@ -160,23 +181,70 @@ class _EpisodeChecker:
             self.add(spec.key, _fmt_trailing(spec), f"{shape} {d.dtype}")
             return False
         if values and spec.kind == "float":
-            bad = _nonfinite(d[()])
+            x = read_values(self.g, spec.key)
+            bad = _nonfinite(x)
             if bad:
                 self.add(spec.key, "finite values", bad)
                 return False
+            if spec.physical:
+                return self.check_range(spec, x)
         return True
+
+    def check_range(self, spec: _Spec, x: np.ndarray) -> bool:
+        """Values of ``spec.key`` against the physical range of ``spec.physical`` (its first columns)."""
+        r = PHYSICAL_RANGES[spec.physical]
+        if x.ndim == 2 and len(r.low) > 1:
+            x = x[:, : len(r.low)]
+        # Grippers are checked for their stroke range by check_grippers; here only for garbage.
+        for slack, severity in ((_GARBAGE_SPANS, "error"), (0.0, "warning")):
+            bad = r.outside(x, slack)
+            if bad is not None and not (severity == "warning" and len(r.low) == 1):
+                count, index, value = bad
+                self.add(
+                    spec.key,
+                    f"values in {r.bounds(index, slack)}"
+                    + (f", the robot's range widened by {slack:g}× its width" if slack else ""),
+                    f"{count} value(s) outside, the first {value:.6g} at step {index[0]}, index {index}",
+                    severity,
+                )
+                return severity != "error"
+        return True
+
+    def check_padding(self) -> None:
+        """Point clouds without a real point: an error if every frame is so, a warning for some frames."""
+        d = read_object(self.g, keys.PCD_MASK)
+        with reading(self.file, self.episode, keys.PCD_MASK):
+            real = np.concatenate(
+                [d[s : s + _CHUNK_FRAMES].reshape(-1, d.shape[1]).any(axis=1) for s in range(0, d.shape[0], _CHUNK_FRAMES)]
+            )  # fmt: skip
+        empty = np.flatnonzero(~real)
+        if len(empty) == len(real):
+            self.add(
+                keys.PCD_MASK,
+                "at least one real point (mask True) in the episode's clouds",
+                f"all {len(real)} frames are padding only (an empty point cloud everywhere)",
+            )
+        elif len(empty):
+            self.add(
+                keys.PCD_MASK,
+                "at least one real point per frame",
+                f"{len(empty)} of {len(real)} frames are padding only, the first at step {int(empty[0])}",
+                "warning",
+            )
 
     def check_lengths(self) -> None:
         for name in dataset_names(self.g):
-            d = self.g[name]
+            d = read_object(self.g, name)
             n = d.shape[0] if d.ndim else None
             if n != self.T:
                 self.add(name, f"{self.T} steps on the first axis (the episode length)", f"shape {d.shape}")
 
     def check_pointcloud_values(self) -> None:
-        d = self.g[keys.PCD_XYZ]
+        d = read_object(self.g, keys.PCD_XYZ)
         for start in range(0, d.shape[0], _CHUNK_FRAMES):
-            bad = _nonfinite(d[start : start + _CHUNK_FRAMES], start)
+            with reading(self.file, self.episode, keys.PCD_XYZ):
+                chunk = d[start : start + _CHUNK_FRAMES]
+            bad = _nonfinite(chunk, start)
             if bad:  # the first bad chunk is enough to name the problem
                 self.add(keys.PCD_XYZ, "finite values", bad)
                 return
@@ -184,7 +252,7 @@ class _EpisodeChecker:
     def check_grippers(self) -> None:
         for key in _GRIPPER_KEYS:
             if key in self.g:
-                x = np.asarray(self.g[key][()], np.float64)
+                x = np.asarray(read_values(self.g, key), np.float64)
                 if x.size and np.all(np.isfinite(x)) and (x.min() < -1e-6 or x.max() > 100.0 + 1e-6):
                     self.add(
                         key,
@@ -222,6 +290,8 @@ class _EpisodeChecker:
             self.check_spec(_GOAL_SPEC, values=True)
         if has_pcd:
             pcd_ok = all([self.check_spec(s, values=False) for s in _PCD_SPECS])
+            if pcd_ok:
+                self.check_padding()
             if pcd_ok and self.deep:
                 self.check_pointcloud_values()
         self.check_grippers()
@@ -256,43 +326,52 @@ def verify_file(
     except OSError as e:
         return [Problem(path, "", "a complete HDF5 file", f"unreadable ({e}); truncated or corrupt?")], {}
     try:
-        layout_ = detect_layout(f)
-        if layout_ is None:
-            return [
-                Problem(
-                    path,
-                    "",
-                    "demo_* groups (training file) or obs/ + action/ (recording)",
-                    f"top-level entries {sorted(f)}",
-                )
-            ], {}
-        if keys.ATTR_TASK_SPEC in f.attrs:
-            try:
-                task_spec_from_json(f.attrs[keys.ATTR_TASK_SPEC], path)
-            except DataError as e:
-                problems.append(Problem(path, f"@{keys.ATTR_TASK_SPEC}", "a TaskSpec as JSON", str(e)))
-        if layout_ == keys.TRAINING and keys.ATTR_NUM_DEMOS in f.attrs:
-            n = int(np.asarray(f.attrs[keys.ATTR_NUM_DEMOS]))
-            if n != len(demo_names(f)):
-                problems.append(
-                    Problem(
-                        path,
-                        f"@{keys.ATTR_NUM_DEMOS}",
-                        f"{len(demo_names(f))} (demo groups)",
-                        str(n),
-                        severity="warning",
-                    )
-                )
-        for name, group in _episodes(f, layout_):
-            try:
-                found, modality = _EpisodeChecker(path, name, group, layout_, deep, min_length).run()
-            except (OSError, RuntimeError, KeyError) as e:  # h5py raises these on truncated/corrupt datasets
-                found, modality = [Problem(path, "", "readable datasets", f"read error: {e}", name)], ""
-            problems += found
-            modalities[name] = modality
+        _verify_open_file(f, path, deep, min_length, problems, modalities)
+    except DataReadError as e:  # an object outside the episodes' datasets (a demo group, the root)
+        problems.append(_unreadable(e))
     finally:
         f.close()
     return problems, modalities
+
+
+def _unreadable(e: DataReadError) -> Problem:
+    return Problem(
+        e.file, e.key, "a readable HDF5 object (header and data)",
+        f"unreadable ({type(e.cause).__name__}: {e.cause}); the file is corrupt", e.episode,
+    )  # fmt: skip
+
+
+def _verify_open_file(
+    f: h5py.File, path: str, deep: bool, min_length: int, problems: list[Problem], modalities: dict[str, str]
+) -> None:
+    layout_ = detect_layout(f)
+    if layout_ is None:
+        problems.append(Problem(path, "", "demo_* groups (training file) or obs/ + action/ (recording)",
+                                f"top-level entries {sorted(f)}"))  # fmt: skip
+        return
+    if keys.ATTR_TASK_SPEC in f.attrs:
+        try:
+            task_spec_from_json(f.attrs[keys.ATTR_TASK_SPEC], path)
+        except DataError as e:
+            problems.append(Problem(path, f"@{keys.ATTR_TASK_SPEC}", "a TaskSpec as JSON", str(e)))
+    if layout_ == keys.TRAINING and keys.ATTR_NUM_DEMOS in f.attrs:
+        n = int(np.asarray(f.attrs[keys.ATTR_NUM_DEMOS]))
+        if n != len(demo_names(f)):
+            problems.append(Problem(path, f"@{keys.ATTR_NUM_DEMOS}", f"{len(demo_names(f))} (demo groups)", str(n),
+                                    severity="warning"))  # fmt: skip
+    for name, group in _episodes(f, layout_):
+        try:
+            found, modality = _EpisodeChecker(path, name, group, layout_, deep, min_length).run()
+        except DataReadError as e:
+            found, modality = [_unreadable(e)], ""
+        except (
+            OSError,
+            RuntimeError,
+            KeyError,
+        ) as e:  # raw h5py errors outside a named read: name the episode
+            found, modality = [Problem(path, "", "readable datasets", f"read error: {e}", name)], ""
+        problems += found
+        modalities[name] = modality
 
 
 def verify_files(paths: Sequence[str], *, deep: bool = False, min_length: int = 1) -> list[Problem]:
