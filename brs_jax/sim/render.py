@@ -38,6 +38,19 @@ def _unbatch(tree: Any, index: int | None) -> Any:
     return tree if index is None else jax.tree.map(lambda x: x[index], tree)
 
 
+def load_state(
+    env: Any, model: mujoco.MjModel, data: mujoco.MjData, state: Any, index: int | None = None
+) -> None:
+    """Put ``state`` (environment ``index`` of a batched one) into a native copy of ``env``'s model and data:
+    the per-episode model fields (e.g. a box's size) first, then the physics state and ``mj_forward``."""
+    state = jax.device_get(_unbatch(state, index))
+    m_env = env.episode_model(state.info["task"])
+    for name in ("geom_size", "body_inertia", "eq_data"):
+        getattr(model, name)[:] = np.asarray(getattr(m_env, name))
+    mjx.get_data_into(data, model, state.data)
+    mujoco.mj_forward(model, data)
+
+
 class EpisodeRenderer:
     """Renders states of one environment of ``env`` with a camera that follows the robot's base.
 
@@ -71,12 +84,7 @@ class EpisodeRenderer:
 
     def frame(self, state: Any, index: int | None = None) -> np.ndarray:
         """(H, W, 3) uint8 picture of ``state`` (environment ``index`` of a batched state)."""
-        state = jax.device_get(_unbatch(state, index))
-        m_env = self.env.episode_model(state.info["task"])
-        for name in ("geom_size", "body_inertia", "eq_data"):
-            getattr(self.model, name)[:] = np.asarray(getattr(m_env, name))
-        mjx.get_data_into(self.data, self.model, state.data)
-        mujoco.mj_forward(self.model, self.data)
+        load_state(self.env, self.model, self.data, state, index)
         base = self.data.site("base_link").xpos
         yaw = float(self.data.qpos[self.env.base_qadr[2]])
         c, s = np.cos(yaw), np.sin(yaw)
