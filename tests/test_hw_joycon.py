@@ -210,6 +210,21 @@ def test_triggers_toggle_grippers_and_buttons_fire_once():
     assert events == [{"start_stop"}, set(), set(), {"pause"}, {"save"}, {"discard"}]
 
 
+def test_home_or_capture_is_the_estop_and_plus_releases_it():
+    m = WholeBodyMapping()
+    none = JoyConInput()
+    home, capture = JoyConInput(buttons=frozenset({"home"})), JoyConInput(buttons=frozenset({"capture"}))
+    plus = JoyConInput(buttons=frozenset({"plus"}))
+    assert m.step(none, home, 0.01).estop and m.step(capture, none, 0.01).estop  # either Joy-Con
+    assert m.step(none, home, 0.01).estop  # held: still stopping
+    assert not m.step(none, none, 0.01).estop
+    both = m.step(capture, JoyConInput(buttons=frozenset({"plus"})), 0.01)
+    assert both.estop and not both.release  # an e-stop held down wins over the release
+    m.step(none, none, 0.01)
+    cmd = m.step(none, plus, 0.01)
+    assert cmd.release and not cmd.estop and not m.step(none, plus, 0.01).release  # once per press
+
+
 def test_device_reader_sets_report_mode_and_keeps_the_newest_report():
     hid = FakeJoyConHID()
     dev = JoyConDevice("right", hid).open()

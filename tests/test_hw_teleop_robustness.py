@@ -15,6 +15,7 @@ import pytest
 
 from brs_jax.data import verify_files
 from brs_jax.hw import dynamixel as dxl
+from brs_jax.hw.joycon import JoyConDevice
 from brs_jax.hw.joylo import BilateralLoop, JoyLoArms, JoyLoFault
 from brs_jax.hw.recorder import Recorder
 from brs_jax.hw.robot import NEUTRAL, JointGroupState, R1Interface, RobotState
@@ -117,7 +118,6 @@ def test_bilateral_teleop_without_joint_velocities_warns_once_and_keeps_damping(
 def test_teleop_without_odometry_warns_and_records_zero_base_velocity(tmp_path):
     from brs_jax.data import keys, read_episode
     from brs_jax.data.h5io import list_episodes
-    from brs_jax.hw.joycon import JoyConDevice
 
     hids = {s: FakeJoyConHID() for s in ("left", "right")}
     station = JoyLoJoyCons(None, {s: JoyConDevice(s, hids[s]).open() for s in hids}, STICKS, stale_s=5.0)
@@ -222,8 +222,6 @@ def test_bilateral_loop_runs_at_400_hz_or_more_beside_the_teleop_loop(emulator_p
     joylo.calibrate()
     loop = BilateralLoop(joylo, hz=500.0)
     devices = {s: FakeJoyConHID() for s in ("left", "right")}
-    from brs_jax.hw.joycon import JoyConDevice
-
     station = JoyLoJoyCons(joylo, {s: JoyConDevice(s, devices[s]).open() for s in devices}, STICKS,
                            loop=loop, stale_s=5.0)  # fmt: skip
     robot = KinematicRobot(AT_NEUTRAL)
@@ -236,11 +234,12 @@ def test_bilateral_loop_runs_at_400_hz_or_more_beside_the_teleop_loop(emulator_p
         n0, t0 = loop.iterations, time.monotonic()
         teleop.run(duration=1.0)  # the 100 Hz teleop loop in this thread, the current loop beside it
         hz = (loop.iterations - n0) / (time.monotonic() - t0)
+        status = teleop.status_line()
     finally:
         r1.close()
         station.close()
     print(f"bilateral loop {hz:.0f} Hz, teleop loop {teleop.loop.achieved_hz():.0f} Hz")
-    assert teleop.faults == 0 and teleop.mode == TRACKING
+    assert teleop.faults == 0 and teleop.mode == TRACKING and "joylo" in status  # the operator sees it
     assert hz >= 400.0
 
 

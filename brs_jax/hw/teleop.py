@@ -340,7 +340,9 @@ class Teleop:
         rec = self.recorder
         rec_text = f"rec {rec.status} {rec.length:4d}  {rec.message}" if rec is not None else "rec off"
         fault = f"  FAULT: {self.fault}" if self.mode == FAULT else ""
-        return (f"{hz:5.1f}/{self.cfg.hz:.0f} Hz  loop {work:4.1f} ms  input age {age:4.0f} ms  "
+        bilateral = getattr(self.device, "loop", None)
+        joylo = f"  joylo {bilateral.achieved_hz:4.0f} Hz" if bilateral is not None else ""
+        return (f"{hz:5.1f}/{self.cfg.hz:.0f} Hz  loop {work:4.1f} ms  input age {age:4.0f} ms{joylo}  "
                 f"[{self.mode}]  {rec_text}{fault}")  # fmt: skip
 
     def run(
