@@ -390,8 +390,7 @@ def load_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False) -> d
     if not path.is_file():
         raise ConvertError(f"{path}: no such file")
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
+        return _numeric(path, _load_npz(path))
     if path.suffix not in (".ckpt", ".pth", ".pt"):
         raise ConvertError(f"{path}: unknown state-dict format {path.suffix!r}; use .npz, .ckpt, .pth or .pt")
     torch = _import_torch(path)
@@ -406,7 +405,44 @@ def load_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False) -> d
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):
         raise ConvertError(f"{path}: expected a state dict (a mapping of tensors), got {type(obj).__name__}")
-    return {k: v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v) for k, v in obj.items()}
+    return _numeric(
+        path, {k: v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v) for k, v in obj.items()}
+    )
+
+
+def _load_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz``, never unpickling; anything unreadable is a :class:`ConvertError`."""
+    try:
+        f = np.load(path, allow_pickle=False)
+    except ValueError:  # numpy's answer to a pickle and to bytes it cannot recognise
+        raise ConvertError(
+            f"{path}: not an .npz archive (neither a zip of arrays nor .npy: numpy could only unpickle it, "
+            "which is never done here since unpickling can run code); save the tensors with numpy.savez"
+        ) from None
+    except Exception as e:  # a damaged zip (BadZipFile, zlib.error, EOFError, OSError, ...)
+        raise ConvertError(f"{path}: cannot read the .npz archive ({type(e).__name__}: {e})") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ConvertError(f"{path}: expected an .npz archive of named arrays, got a single .npy array")
+    out = {}
+    with f:
+        for k in f.files:
+            try:
+                out[k] = f[k]
+            except ValueError as e:  # an object array: it would need unpickling
+                raise ConvertError(f"{path}: array {k!r} cannot be loaded without unpickling ({e})") from None
+            except Exception as e:  # a damaged member
+                raise ConvertError(f"{path}: array {k!r} is unreadable ({type(e).__name__}: {e})") from None
+    return out
+
+
+def _numeric(path: Path, state_dict: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``state_dict`` if every value is a numeric array, else a :class:`ConvertError` naming the key."""
+    for k, v in state_dict.items():
+        if not isinstance(k, str) or v.dtype.kind not in "biuf":
+            raise ConvertError(
+                f"{path}: {k!r} holds {v.dtype} values; a state dict holds numeric tensors only"
+            )
+    return state_dict
 
 
 def save_state_dict(path: str | os.PathLike, state_dict: Mapping[str, np.ndarray]) -> None:

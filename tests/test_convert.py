@@ -251,3 +251,31 @@ def test_schedule_matches_torch_bit_for_bit(torch_ref):
     cfg = ModelConfig()
     for t in (90, 0):
         close(diffusion.ddim_step(cfg, d["sched/x"], d["sched/eps"], t), d[f"sched/step_{t}"], 1e-6)
+
+
+def test_unreadable_npz_files_are_convert_errors_with_exit_code_1_and_no_traceback(tmp_path, capsys):
+    import pickle
+    import subprocess
+    import sys
+
+    bad = {
+        "random": tmp_path / "random.npz",
+        "pickle": tmp_path / "pickle.npz",
+        "object": tmp_path / "object.npz",
+        "strings": tmp_path / "strings.npz",
+    }
+    bad["random"].write_bytes(np.random.default_rng(0).bytes(512))
+    bad["pickle"].write_bytes(pickle.dumps({"policy.w": np.zeros(3, np.float32)}))
+    np.savez(bad["object"], w=np.array([{"x": 1}, None], dtype=object))
+    np.savez(bad["strings"], w=np.array(["a", "b"]))
+    expected = {"random": "not an .npz archive", "pickle": "never done here", "object": "'w' cannot be loaded "
+                "without unpickling", "strings": "'w' holds <U1 values"}  # fmt: skip
+    for name, path in bad.items():
+        with pytest.raises(convert.ConvertError, match=str(path)):
+            convert.load_state_dict(path)
+        assert convert._main(["inspect", str(path)]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {path}: ") and expected[name] in err, err
+    r = subprocess.run([sys.executable, "-m", "brs_jax.convert", "inspect", str(bad["pickle"])],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 1 and "Traceback" not in r.stderr and "never done here" in r.stderr, r.stderr
