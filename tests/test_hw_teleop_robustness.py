@@ -4,6 +4,7 @@ velocities, no odometry, the software e-stop, and JoyLo's bilateral current loop
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import subprocess
 import sys
@@ -99,15 +100,25 @@ def test_bilateral_teleop_without_joint_velocities_warns_once_and_keeps_damping(
     op.joylo("left", [0.1] * 6)  # off the robot: non-zero currents
     op.joycons()
     wait_for_reports(station, op.t)
+    fed = []  # (stamp, q, q̇) of the left arm as the damping term got them
+    feedback = station.feedback
+
+    def spy(inp, q, qd):
+        fed.append((robot.state().joints["left_arm"].stamp, q["left"].copy(), qd["left"].copy()))
+        feedback(inp, q, qd)
+
+    station.feedback = spy
     with caplog.at_level(logging.WARNING, logger="brs_jax.hw.teleop"):
         for i in range(30):
             teleop.step()  # raised a ValueError on the empty velocity before
-            if i == 16:  # the arm moved 0.05 rad in one 10 ms state update (the estimate is held)
-                q_now = {"left": robot.q["left_arm"], "right": robot.q["right_arm"]}
-                np.testing.assert_allclose(teleop._arm_velocity(robot.state(), q_now)["left"], 5.0)
             r1.tick()
-            if i == 15:
+            if i == 15:  # the held arm is pushed 0.05 rad
                 robot.q["left_arm"] = robot.q["left_arm"] + 0.05
+    # q̇ = Δq / Δstamp between successive states, held while the stamp does not change.
+    for (t0, q0, _), (t1, q1, v1) in itertools.pairwise(fed):
+        if t1 > t0:
+            np.testing.assert_allclose(v1, (q1 - q0) / (t1 - t0), rtol=1e-9)
+    assert max(np.abs(v).max() for _, _, v in fed) >= 0.05 / 0.1  # the push was felt as a velocity
     assert teleop.mode == TRACKING
     said = [m for m in teleop.warnings if "no velocities" in m]
     assert len(said) == 1 and len([r for r in caplog.records if "no velocities" in r.message]) == 1
