@@ -11,6 +11,16 @@ Prints one JSON line:
   loop_work_ms    median time an iteration works (the rest of the 10 ms it sleeps), robot_tick_hz the R1
                   interface's own tick rate, overruns the iterations that missed their deadline by a period
 
+  fusion_hz       point-cloud fusion cycles per second (goal >= 30, the reference's publish rate): three
+                  640 x 360 ZED clouds as rosbridge delivers them (PointCloud2, base64) + joint positions in,
+                  one 4096-point PointCloud2 out (``brs_jax.hw.pcd_fusion``, random downsampling, a new message
+                  set each cycle); fusion_cycle_ms its p50/p90, fusion_decoded_points the points decoded per
+                  cycle; for scale zed_full_decode_ms (decoding one whole cloud) and zed_json_parse_ms (parsing
+                  one such message's JSON, which the rosbridge link pays per message received)
+  rosbridge_cloud_kbps  kbit/s that a 30 Hz 4096-point fused cloud costs on the rosbridge JSON link (stand-in
+                  server -> client on loopback, text frames' bytes), unthrottled and with the backend's 100 ms
+                  throttle_rate (rosbridge_cloud_throttled_kbps), with the received rates
+
 The emulator runs in its own process (``python -m tests.hw.servo_emulator``), like a real bus that does not
 share this process's GIL. Self-contained; run under ``flock /tmp/brs_cpu.lock`` on a shared machine.
 """
@@ -135,6 +145,94 @@ def bench_loop(port: str, seconds: float, warmup_s: float, latency_ms: float) ->
     return result
 
 
+def bench_fusion(seconds: float, width: int = 640, height: int = 360) -> dict[str, float]:
+    from brs_jax import layout
+    from brs_jax.hw import pcd_fusion
+    from brs_jax.hw import ros_msgs as msgs
+
+    rng = np.random.default_rng(0)
+    cfg = pcd_fusion.FusionConfig.from_task(layout.REFERENCE_TASKS["put_items_onto_shelves"])
+    torso, left, right = [0.0] * 4, layout.NEUTRAL_LEFT_ARM, layout.NEUTRAL_RIGHT_ARM
+    poses = pcd_fusion.camera_poses(torso, left, right)
+
+    def message_set() -> dict[str, dict]:  # a room 0.3-3 m around each camera, 10 % invalid pixels
+        out = {}
+        for cam in msgs.ZED_CAMERAS:
+            z = rng.uniform(0.3, 3.0, (height, width))
+            u, v = np.meshgrid(np.linspace(1, -1, width), np.linspace(0.6, -0.6, height))
+            xyz = np.stack([z, u * z, v * z], axis=-1).astype(np.float32)
+            xyz[rng.random((height, width)) < 0.1] = np.nan
+            rgb = rng.integers(0, 256, (height, width, 3)).astype(np.uint8)
+            out[cam] = json.loads(
+                json.dumps(msgs.pointcloud2(xyz, rgb, 1.0, frame_id=msgs.ZED_FRAME[cam], alpha=255))
+            )
+        return out
+
+    sets = [message_set() for _ in range(3)]
+    text = json.dumps({"op": "publish", "topic": msgs.ZED_POINTCLOUD["head"], "msg": sets[0]["head"]})
+    t0 = time.perf_counter()
+    json.loads(text)
+    parse_ms = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    msgs.PointCloud2View(sets[0]["head"]).points()
+    full_ms = 1e3 * (time.perf_counter() - t0)
+    cycles, decoded, inside = [], [], 0.0
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        views = {cam: msgs.PointCloud2View(m) for cam, m in sets[len(cycles) % len(sets)].items()}
+        poses = pcd_fusion.camera_poses(torso, left, right)  # per cycle, as the node (new joint states)
+        out = pcd_fusion.fuse(views, poses, cfg, rng, inside)
+        msgs.pointcloud2(out.xyz, out.rgb, 1.0, seq=len(cycles))
+        cycles.append(time.perf_counter() - t0)
+        decoded.append(out.decoded)
+        inside = out.inside_fraction
+        assert len(out.xyz) == cfg.num_points
+    warm = cycles[3:] or cycles
+    return {
+        "fusion_hz": round(len(warm) / sum(warm), 1),
+        "fusion_cycle_ms": round(1e3 * statistics.median(warm), 2),
+        "fusion_cycle_p90_ms": round(1e3 * float(np.percentile(warm, 90)), 2),
+        "fusion_decoded_points": int(statistics.median(decoded)),
+        "fusion_input_points": 3 * width * height,
+        "zed_full_decode_ms": round(full_ms, 2),
+        "zed_json_parse_ms": round(parse_ms, 2),
+    }
+
+
+def bench_rosbridge_cloud(seconds: float, hz: float = 30.0) -> dict[str, float]:
+    from brs_jax.hw import ros_msgs as msgs
+    from brs_jax.hw.rosbridge import RosbridgeClient, wait_until
+    from tests.hw.rosbridge_standin import RosbridgeStandIn
+
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-1, 2, (4096, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (4096, 3)).astype(np.uint8)
+    out = {}
+    for name, throttle_ms in (("", 0), ("_throttled", 100)):
+        with RosbridgeStandIn() as standin:
+            client = RosbridgeClient(standin.url)
+            got = []
+            client.subscribe(msgs.FUSED_POINTCLOUD, msgs.POINTCLOUD2, got.append, throttle_ms=throttle_ms)
+            client.start()
+            try:
+                wait_until(lambda: msgs.FUSED_POINTCLOUD in standin.subs, 10.0)
+                b0, t0, k = client.bytes_received, time.monotonic(), 0
+                while time.monotonic() - t0 < seconds:
+                    standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, rgb, time.time(), seq=k))
+                    k += 1
+                    time.sleep(max(0.0, t0 + k / hz - time.monotonic()))
+                time.sleep(0.2)  # the last frames in flight
+                span = time.monotonic() - t0
+                out[f"rosbridge_cloud{name}_kbps"] = round(8 * (client.bytes_received - b0) / span / 1e3, 1)
+                out[f"rosbridge_cloud{name}_hz"] = round(len(got) / span, 1)
+            finally:
+                client.close()
+    out["rosbridge_cloud_msg_bytes"] = len(json.dumps({"op": "publish", "topic": msgs.FUSED_POINTCLOUD,
+                                                       "msg": msgs.pointcloud2(xyz, rgb, 0.0)}))  # fmt: skip
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cycles", type=int, default=1000, help="timed bus cycles (after --warmup)")
@@ -148,14 +246,26 @@ def main() -> None:
         help="latency timer assumed for packet timeouts (the real U2D2: 1 ms; the Python emulator "
         "may answer later than that on a loaded machine)",
     )
+    p.add_argument("--fusion-seconds", type=float, default=5.0, help="timed seconds of the fusion cycles")
+    p.add_argument(
+        "--rosbridge-seconds", type=float, default=3.0, help="seconds of 30 Hz clouds per throttle"
+    )
+    p.add_argument("--parts", nargs="+", choices=("bus", "fusion", "rosbridge"), default=["bus", "fusion", "rosbridge"],
+                   help="what to measure: the JoyLo bus + teleop loop, the point-cloud fusion, the cloud's link cost")  # fmt: skip
     args = p.parse_args()
-    proc, port = start_emulator()
-    try:
-        out = bench_sync_cycle(port, args.cycles, args.warmup, args.latency_ms)
-        out.update(bench_loop(port, args.seconds, args.loop_warmup, args.latency_ms))
-    finally:
-        proc.stdin.close()
-        proc.wait(10)
+    out = {}
+    if "bus" in args.parts:
+        proc, port = start_emulator()
+        try:
+            out.update(bench_sync_cycle(port, args.cycles, args.warmup, args.latency_ms))
+            out.update(bench_loop(port, args.seconds, args.loop_warmup, args.latency_ms))
+        finally:
+            proc.stdin.close()
+            proc.wait(10)
+    if "fusion" in args.parts:
+        out.update(bench_fusion(args.fusion_seconds))
+    if "rosbridge" in args.parts:
+        out.update(bench_rosbridge_cloud(args.rosbridge_seconds))
     out.update({"machine": platform.machine(), "cpus": os.cpu_count(), "load_avg_1m": os.getloadavg()[0]})
     print(json.dumps(out))
 

@@ -201,15 +201,14 @@ def _cropped(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Points ``idx`` of each cloud (None: all) in the base-COM frame, those inside the box, and how many were
     decoded. NaN and ±inf points (nothing seen, out of the depth range) fail the box test."""
-    xyzs, rgbs, decoded = [], [], 0
+    xyzs, rgbs = [], []
     for view, pose, i in zip(clouds, poses, idx):
         xyz, rgb = view.points(i)
-        decoded += len(xyz)
-        p = transform_points(xyz, pose)
-        keep = _crop(p, cfg)
-        xyzs.append(p[keep])
-        rgbs.append(rgb[keep])
-    return np.concatenate(xyzs), np.concatenate(rgbs), decoded
+        xyzs.append(transform_points(xyz, pose))
+        rgbs.append(rgb)
+    xyz, rgb = np.concatenate(xyzs), np.concatenate(rgbs)
+    keep = _crop(xyz, cfg)
+    return xyz[keep], rgb[keep], len(xyz)
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -254,7 +253,7 @@ def fuse(
     if cfg.downsample == "random" and inside_fraction > 0:
         k = int(np.ceil(1.25 * n / inside_fraction)) + 256
         if k < total:
-            cand = rng.choice(total, k, replace=False)
+            cand = np.sort(rng.choice(total, k, replace=False))  # sorted: the records are read in order
             starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
             idx = [cand[(cand >= s) & (cand < s + m)] - s for s, m in zip(starts, sizes)]
             xyz, rgb, decoded = _cropped(views, cam_poses, cfg, idx)

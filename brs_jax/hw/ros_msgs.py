@@ -125,10 +125,11 @@ XYZRGB_FIELDS: tuple[dict[str, Any], ...] = tuple(
     for i, k in enumerate(("x", "y", "z", "rgb"))
 )
 XYZRGB_POINT_STEP = 16
-_B64_LUT = np.zeros(256, np.uint8)
-_B64_LUT[np.frombuffer(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/", np.uint8)] = (
-    np.arange(64)
-)
+_B64_ALPHABET = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/"
+_B64_VALUE = np.zeros(256, np.uint32)
+_B64_VALUE[np.frombuffer(_B64_ALPHABET, np.uint8)] = np.arange(64)
+# Two base64 characters (the low and high byte of a little-endian uint16) → their 12 bits.
+_B64_PAIR = (_B64_VALUE[np.arange(65536) & 0xFF] << 6) | _B64_VALUE[np.arange(65536) >> 8]
 
 
 def pointcloud2(
@@ -167,16 +168,18 @@ def _b64_records(text: bytes, idx: np.ndarray, step: int) -> np.ndarray:
     4-character groups at the same index of the text.
     """
     groups = -(-(step + 2) // 3)  # 3-byte groups a record can straddle
-    first = (idx.astype(np.int64) * step) // 3
-    chars = np.frombuffer(text, np.uint8)
-    pos = np.minimum(4 * first[:, None] + np.arange(4 * groups), len(chars) - 1)  # the tail is never used
-    v = _B64_LUT[chars[pos]].reshape(-1, groups, 4)
-    out = np.empty((len(idx), groups, 3), np.uint8)
-    out[..., 0] = (v[..., 0] << 2) | (v[..., 1] >> 4)
-    out[..., 1] = (v[..., 1] << 4) | (v[..., 2] >> 2)
-    out[..., 2] = (v[..., 2] << 6) | v[..., 3]
-    skip = (idx.astype(np.int64) * step) % 3
-    return np.take_along_axis(out.reshape(len(idx), -1), skip[:, None] + np.arange(step), axis=1)
+    start = idx.astype(np.int64) * step
+    quads = np.frombuffer(text, "<u4", count=len(text) // 4)  # one 4-character group each
+    last = len(quads) - 1  # a record's unused tail may point past the end
+    quad = quads[np.minimum((start // 3)[:, None] + np.arange(groups), last)]
+    word = (_B64_PAIR[quad & 0xFFFF] << 12) | _B64_PAIR[quad >> 16]  # 24 bits per group
+    raw = np.stack([word >> 16, word >> 8, word], axis=-1).astype(np.uint8).reshape(len(idx), -1)
+    out = np.empty((len(idx), step), np.uint8)
+    skip = start % 3
+    for k in range(3):
+        rows = skip == k
+        out[rows] = raw[rows, k : k + step]
+    return out
 
 
 class PointCloud2View:
@@ -226,7 +229,8 @@ class PointCloud2View:
         (default: all, in row-major order)."""
         # Gathering a record from base64 costs ~8x decoding it with the rest: worth it for a few only.
         if self._raw is None and idx is not None and 8 * len(idx) < self.size:
-            return _split_xyzrgb(_b64_records(self._text, np.asarray(idx), XYZRGB_POINT_STEP))
+            idx = np.asarray(idx)
+            return _split_xyzrgb(_b64_records(self._text, idx, XYZRGB_POINT_STEP))
         if self._raw is None:
             self._raw = base64.b64decode(self._text)
         raw = self._raw

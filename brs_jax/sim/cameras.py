@@ -287,3 +287,58 @@ def sim_real_check(
     out["shading"] = cameras.shading
     out["resolution"] = {cam: [i.width, i.height] for cam, i in cameras.intrinsics.items()}
     return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import argparse
+    import json
+    import time
+
+    from brs_jax import mjx_env
+    from brs_jax.compile_cache import enable_compilation_cache
+    from brs_jax.sim import collect
+
+    p = argparse.ArgumentParser(
+        prog="python -m brs_jax.sim.cameras",
+        description="The sim<->real check of the point-cloud fusion on states of a scripted-expert episode: "
+        "one JSON line per state and shading (Chamfer distance in mm per camera and fused, colour error).",
+    )
+    p.add_argument("--task", default="put_box_on_shelf", help="a point-cloud task of brs_jax.mjx_env")
+    p.add_argument("--seed", type=int, default=0, help="episode seed")
+    p.add_argument("--steps", type=int, nargs="+", default=[0, 40, 80, 120], help="policy steps to check")
+    p.add_argument("--shading", nargs="+", choices=("flat", "lit"), default=["flat", "lit"])
+    p.add_argument("--zed-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                   help="render every camera at this size (the ZED driver's 168 x 94) instead of the ray grid's")  # fmt: skip
+    args = p.parse_args(argv)
+    enable_compilation_cache()
+    env = mjx_env.make(args.task)
+    runner = collect.ExpertRunner.build(env)
+    _, states = runner.run(np.array([args.seed]), max_steps=max(args.steps) + 1, keep_states=True)
+    size = None if args.zed_size is None else dict.fromkeys(msgs.ZED_CAMERAS, tuple(args.zed_size))
+    for shading in args.shading:
+        cams = ZedCameras(env, size=size, shading=shading)
+        for step in args.steps:
+            render.load_state(env, cams.model, cams.data, states[min(step, len(states) - 1)], 0)
+            t0 = time.perf_counter()
+            cams.render()
+            render_ms = 1e3 * (time.perf_counter() - t0)
+            out = sim_real_check(env, cams, seed=args.seed)
+            print(
+                json.dumps(
+                    {
+                        "task": args.task,
+                        "seed": args.seed,
+                        "step": step,
+                        "render_ms": round(render_ms, 1),
+                        **out,
+                    }
+                )
+            )
+        cams.close()
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
