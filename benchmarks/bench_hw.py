@@ -222,8 +222,8 @@ def bench_rosbridge_cloud(seconds: float, hz: float = 30.0) -> dict[str, float]:
                     standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, rgb, time.time(), seq=k))
                     k += 1
                     time.sleep(max(0.0, t0 + k / hz - time.monotonic()))
-                time.sleep(0.2)  # the last frames in flight
                 span = time.monotonic() - t0
+                time.sleep(0.2)  # the last frames in flight (counted: they were published within the span)
                 out[f"rosbridge_cloud{name}_kbps"] = round(8 * (client.bytes_received - b0) / span / 1e3, 1)
                 out[f"rosbridge_cloud{name}_hz"] = round(len(got) / span, 1)
             finally:
