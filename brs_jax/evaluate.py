@@ -38,6 +38,14 @@ compile). Reports (``eval_stats``): success of the entire task and of every sub-
 intervals, safety counters, episode length; files: ``summary.json``, ``success.png`` (bar plot with the
 intervals) and MP4 videos of the first ``--videos`` episodes of every controller (the same seeds, side by
 side).
+
+The **vision check** (``--vision-check``, :data:`VIEWS`) runs the same policy on the same episodes twice more,
+with what it sees of the scene altered at every step before it reaches the policy (the simulator and the
+baselines are untouched): ``shuffled`` gives each environment the point cloud (or goal, for a state-based
+model) of another environment of the batch — a random non-zero cyclic shift of the batch, drawn anew each
+step, so no environment ever sees its own — and ``zeroed`` removes every point (mask all False: after the
+shared preprocessing the cloud is all padding, zeros; a goal becomes zeros). A policy that uses what it sees
+loses its success under both; one that succeeds anyway acts from proprioception alone.
 """
 
 from __future__ import annotations
@@ -63,6 +71,9 @@ from brs_jax.sim.env_base import SAFETY_METRICS, R1Env, State
 
 POLICY, NOOP, EXPERT = "policy", "noop", "expert"
 CONTROLLERS = (POLICY, NOOP, EXPERT)
+NORMAL, SHUFFLED, ZEROED = "normal", "shuffled", "zeroed"
+VIEWS = (NORMAL, SHUFFLED, ZEROED)  # what the policy is shown of the scene (the vision check)
+VIEW_KEY_SALT = 0x5A1F  # fold_in constant of the shuffle's per-step keys
 DEFAULT_SEED = 100_000  # first evaluation episode; the collector's episodes are 0, 1, …
 CONTROLLER_KEY_SALT = 0xE7A1  # fold_in constant: controller keys are independent of the environment's
 HOOK_EPISODES = 16  # the training callback's default batch (one batch of 16 episodes)
@@ -216,6 +227,56 @@ class ExpertController:
         return jax.vmap(self.expert.act)(states, cstate, step_keys)
 
 
+# --- the vision check's views of the scene ---------------------------------------------------------------------
+def scene_keys(obs: Mapping[str, jax.Array]) -> tuple[str, ...]:
+    """The observation keys that carry the scene (point cloud or goal), as opposed to proprioception."""
+    cloud = tuple(
+        k for k in (layout.POINTCLOUD_XYZ, layout.POINTCLOUD_RGB, layout.POINTCLOUD_MASK) if k in obs
+    )
+    return cloud + ((layout.GOAL,) if layout.GOAL in obs else ())
+
+
+def view_obs(obs: Mapping[str, jax.Array], view: jax.Array, key: jax.Array) -> dict[str, jax.Array]:
+    """Batched raw observations (leading axis B) as the vision check shows them: ``view`` indexes
+    :data:`VIEWS` (a traced int32). ``shuffled``: the scene keys of environment ``(i + k) mod B`` with one
+    random ``k`` in [1, B) from ``key``; ``zeroed``: no points (mask False, xyz and rgb 0) and a zero goal."""
+    obs = dict(obs)
+    keys = scene_keys(obs)
+    b = next(iter(obs.values())).shape[0]
+    shift = jax.random.randint(key, (), 1, max(b, 2))
+    perm = (jnp.arange(b) + shift) % b
+
+    def normal(o: dict) -> dict:
+        return o
+
+    def shuffled(o: dict) -> dict:
+        return {**o, **{k: o[k][perm] for k in keys}}
+
+    def zeroed(o: dict) -> dict:
+        out = {**o, **{k: jnp.zeros_like(o[k]) for k in keys}}
+        if layout.POINTCLOUD_XYZ in o:
+            out[layout.POINTCLOUD_MASK] = jnp.zeros(o[layout.POINTCLOUD_XYZ].shape[:-1], bool)
+        return out
+
+    if layout.POINTCLOUD_XYZ in obs and layout.POINTCLOUD_MASK not in obs:
+        obs[layout.POINTCLOUD_MASK] = jnp.ones(obs[layout.POINTCLOUD_XYZ].shape[:-1], bool)
+    return jax.lax.switch(view, (normal, shuffled, zeroed), obs)
+
+
+def view_label(name: str, view: str) -> str:
+    """The report name of controller ``name`` under ``view`` (``policy``, ``policy/shuffled``, ...)."""
+    return name if view == NORMAL else f"{name}-{view}"
+
+
+def vision_check_summary(reports: Mapping[str, Mapping[str, Any]], name: str = POLICY) -> dict[str, Any]:
+    """Entire-task success of ``name`` under each view and the share of it each altered view removes
+    (``cut`` 1.0 = down to nothing; None where the normal run had no success to cut)."""
+    rate = {v: reports[view_label(name, v)]["entire_task_success"] for v in VIEWS}
+    base = rate[NORMAL]
+    cut = {v: (None if base == 0 else round(1.0 - rate[v] / base, 4)) for v in (SHUFFLED, ZEROED)}
+    return {"success": rate, "cut": cut}
+
+
 # --- results ---------------------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Rollouts:
@@ -310,11 +371,14 @@ class Evaluator:
         return cls(env, controllers, batch_size, max_steps=max_steps, compiler_options=compiler_options)
 
     # --- the jitted loop ------------------------------------------------------------------------------
-    def _rollout(self, params: Any, seeds: jax.Array, which: jax.Array) -> tuple[dict, dict, dict]:
+    def _rollout(
+        self, params: Any, seeds: jax.Array, which: jax.Array, view: jax.Array
+    ) -> tuple[dict, dict, dict]:
         env, b = self.env, self.batch_size
         benv = mjx_env.VmapWrapper(env)
         env_keys = jax.vmap(jax.random.key)(seeds)
         ctrl_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(env_keys, CONTROLLER_KEY_SALT)
+        view_key = jax.random.fold_in(env_keys[0], VIEW_KEY_SALT)
         states = benv.reset(env_keys)
         ctrls = [self.controllers[n] for n in self.names]
         cstates = tuple(c.init(params, states, ctrl_keys) for c in ctrls)
@@ -343,7 +407,8 @@ class Evaluator:
 
         def live(c: tuple, t: jax.Array) -> tuple[tuple, dict]:
             s, cs, alive, metrics, length = c
-            action, cs = jax.lax.switch(which, branches, t, s, cs)
+            seen = s.replace(obs=view_obs(s.obs, view, jax.random.fold_in(view_key, t)))
+            action, cs = jax.lax.switch(which, branches, t, seen, cs)
             nxt = benv.step(s, action)
             metrics = {k: jnp.where(alive, nxt.metrics[k], metrics[k]) for k in metrics}
             length = length + alive.astype(jnp.int32)
@@ -379,7 +444,8 @@ class Evaluator:
             )
         t0 = time.perf_counter()
         seeds = jax.ShapeDtypeStruct((self.batch_size,), jnp.uint32)
-        lowered = self._program.lower(params, seeds, jax.ShapeDtypeStruct((), jnp.int32))
+        scalar = jax.ShapeDtypeStruct((), jnp.int32)
+        lowered = self._program.lower(params, seeds, scalar, scalar)
         self._compiled = lowered.compile(compiler_options=self.compiler_options or None)
         self._param_shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), params)
         self.compile_seconds = time.perf_counter() - t0
@@ -393,13 +459,18 @@ class Evaluator:
         episodes: int = 100,
         seed: int = DEFAULT_SEED,
         *,
+        view: str = NORMAL,
         videos: int = 0,
         progress: bool = False,
     ) -> Rollouts:
-        """Evaluate controller ``name`` on episodes ``seed … seed + episodes − 1``; keep the positions of the
-        first ``videos`` episodes for rendering."""
+        """Evaluate controller ``name`` on episodes ``seed … seed + episodes − 1`` shown the scene as ``view``
+        (:data:`VIEWS`); keep the positions of the first ``videos`` episodes for rendering."""
         if name not in self.controllers:
             raise KeyError(f"no controller {name!r} in this evaluator; it has {list(self.names)}")
+        if view not in VIEWS:
+            raise ValueError(f"unknown view {view!r}; choose from {list(VIEWS)}")
+        if view == SHUFFLED and self.batch_size < 2:
+            raise ValueError("the shuffled view swaps clouds between environments: it needs a batch of >= 2")
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
         if name == POLICY and params is None:
@@ -416,13 +487,19 @@ class Evaluator:
             raise ValueError(f"seeds {seed}…{seeds[-1]} do not fit in uint32")
         from tqdm import tqdm
 
-        bar = tqdm(total=episodes, desc=f"eval {name}", unit="ep", disable=not progress, file=sys.stderr)
+        label = view_label(name, view)
+        bar = tqdm(total=episodes, desc=f"eval {label}", unit="ep", disable=not progress, file=sys.stderr)
         t0 = time.perf_counter()
         per_batch, frames = [], []
         for i in range(n_batches):
             chunk = seeds[i * b : (i + 1) * b]
             out = jax.device_get(
-                self._compiled(params, jnp.asarray(chunk, jnp.uint32), jnp.asarray(which, jnp.int32))
+                self._compiled(
+                    params,
+                    jnp.asarray(chunk, jnp.uint32),
+                    jnp.asarray(which, jnp.int32),
+                    jnp.asarray(VIEWS.index(view), jnp.int32),
+                )
             )
             episodes_i, traj, first = out
             per_batch.append(episodes_i)
@@ -437,7 +514,7 @@ class Evaluator:
             bar.set_postfix_str(f"≤{rate:.0f} env-steps/s")
         bar.close()
         cat = {k: np.concatenate([p[k] for p in per_batch])[:episodes] for k in per_batch[0]}
-        return Rollouts(name, seeds[:episodes], cat, frames, self.sub_tasks, time.perf_counter() - t0)
+        return Rollouts(label, seeds[:episodes], cat, frames, self.sub_tasks, time.perf_counter() - t0)
 
 
 def _episode_frames(traj: dict, first: dict, j: int, length: int, seed: int) -> dict[str, Any]:
@@ -551,9 +628,11 @@ def evaluate(
     videos: int = 0,
     progress: bool = False,
     evaluator: Evaluator | None = None,
+    vision_check: bool = False,
 ) -> dict[str, Rollouts]:
     """Evaluate ``controllers`` (a subset of ``policy``, ``noop``, ``expert``) on the same episodes.
-    Pass ``evaluator`` to reuse a compiled one (e.g. for every seed of one model)."""
+    Pass ``evaluator`` to reuse a compiled one (e.g. for every seed of one model). ``vision_check`` adds the
+    policy under the ``shuffled`` and ``zeroed`` views (``policy-shuffled``, ``policy-zeroed``)."""
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; choose from {list(CONTROLLERS)}")
@@ -569,11 +648,20 @@ def evaluate(
             action_repeat=action_repeat,
             max_steps=max_steps,
         )
+    if vision_check and POLICY not in controllers:
+        raise ValueError("the vision check evaluates the policy: keep 'policy' in the controllers")
     params = None if bundle is None else bundle.params
-    return {
-        name: evaluator.run(name, params, episodes, seed, videos=videos, progress=progress)
-        for name in controllers
-    }
+    runs = [(name, NORMAL) for name in controllers]
+    if vision_check:
+        runs[controllers.index(POLICY) + 1 : controllers.index(POLICY) + 1] = [
+            (POLICY, SHUFFLED),
+            (POLICY, ZEROED),
+        ]
+    results = {}
+    for name, view in runs:
+        ro = evaluator.run(name, params, episodes, seed, view=view, videos=videos, progress=progress)
+        results[ro.controller] = ro
+    return results
 
 
 # --- the training callback ---------------------------------------------------------------------------------------
@@ -700,6 +788,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-steps", type=int, default=None, help="steps per episode (default: the task's horizon)"
     )
+    p.add_argument(
+        "--vision-check",
+        action="store_true",
+        help="also run the policy with every environment's point cloud (or goal) swapped for another "
+        "environment's at every step (policy-shuffled) and with an empty cloud (policy-zeroed); needs --batch >= 2",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
         "overrides", nargs="*", metavar="path=value", help="task config overrides, as for brs_jax.sim.collect"
@@ -735,7 +829,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"compiled in {evaluator.compile_seconds:.0f} s", file=sys.stderr)
         results = evaluate(
             env, bundle, episodes=args.episodes, seed=args.seed, controllers=controllers, videos=args.videos,
-            progress=not args.no_progress, evaluator=evaluator,
+            progress=not args.no_progress, evaluator=evaluator, vision_check=args.vision_check,
         )  # fmt: skip
     except (ValueError, KeyError, config_lib.ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -745,6 +839,14 @@ def main(argv: Sequence[str] | None = None) -> int:
              "bundle": args.bundle}  # fmt: skip
     reports = write_outputs(env, results, args.out, extra=extra, title=f"{args.task}, seeds {args.seed}+")
     print(eval_stats.format_table(reports))
+    if args.vision_check:
+        vc = vision_check_summary(reports)
+        print(
+            "vision check: entire-task success "
+            + ", ".join(f"{v} {100 * r:.1f}%" for v, r in vc["success"].items())
+            + "; share of the success removed: "
+            + ", ".join(f"{v} {'n/a' if c is None else f'{100 * c:.0f}%'}" for v, c in vc["cut"].items())
+        )
     print(
         f"wrote {Path(args.out) / 'summary.json'}, success.png and {sum(len(r['videos']) for r in reports.values())} videos"
     )

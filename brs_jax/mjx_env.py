@@ -29,6 +29,7 @@ Env = R1Env
 TASKS: types.MappingProxyType[str, str] = types.MappingProxyType(
     {
         "wipe_table": "brs_jax.sim.tasks.wipe_table:WipeTable",
+        "lift_box": "brs_jax.sim.tasks.lift_box:LiftBox",
         "put_box_on_shelf": "brs_jax.sim.tasks.put_box_on_shelf:PutBoxOnShelf",
     }
 )

@@ -54,6 +54,7 @@ class JobConfig:
     eval_batch: int = 32  # environments per evaluation batch
     eval_seed: int = 100_000  # first evaluation episode seed, far from the collector's
     videos: int = 2  # episodes per controller rendered to MP4
+    vision_check: bool = False  # also evaluate the policy with shuffled and zeroed clouds (brs_jax.evaluate)
 
     def __post_init__(self) -> None:
         for name in ("demos", "collect_batch", "eval_episodes", "eval_batch"):
@@ -185,7 +186,7 @@ def run(workdir: str | Path, job: JobConfig, experiment: Any, *, progress: bool 
         print(f"compiled in {evaluator.compile_seconds:.0f} s", file=sys.stderr)
         results = evaluate.evaluate(
             env, bundle, episodes=job.eval_episodes, seed=job.eval_seed, videos=job.videos, progress=progress,
-            evaluator=evaluator,
+            evaluator=evaluator, vision_check=job.vision_check,
         )  # fmt: skip
         extra = {"bundle": str(bundle_dir), "execution": {"action_execute_start_idx": 0, "action_repeat": 1}}
         reports = evaluate.write_outputs(
@@ -198,6 +199,8 @@ def run(workdir: str | Path, job: JobConfig, experiment: Any, *, progress: bool 
         **clock.report(),
         "entire_task_success": {k: r["entire_task_success"] for k, r in reports.items()},
     }
+    if job.vision_check:
+        summary["vision_check"] = evaluate.vision_check_summary(reports)
     write_text_atomic(workdir / "quickstart.json", json.dumps(summary, indent=1))
     print(f"\n{job.task}: {job.eval_episodes} episodes per controller, seeds {job.eval_seed}+")
     print(eval_stats.format_table(reports))

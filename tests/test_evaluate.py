@@ -200,6 +200,89 @@ def test_noop_holds_the_measured_pose_with_zero_base_velocity(env):
     assert float(command["right_gripper"][0]) == 1.0  # the sponge stays gripped
 
 
+# --- the vision check ----------------------------------------------------------------------------------------
+def _cloud_obs(b: int, n: int = 16) -> dict:
+    rng = np.random.default_rng(0)
+    return {
+        layout.POINTCLOUD_XYZ: jnp.asarray(rng.uniform(-0.5, 1.5, (b, n, 3)), jnp.float32),
+        layout.POINTCLOUD_RGB: jnp.asarray(rng.integers(0, 256, (b, n, 3)), jnp.uint8),
+        layout.POINTCLOUD_MASK: jnp.asarray(rng.uniform(size=(b, n)) < 0.8),
+        "qpos/torso": jnp.asarray(rng.normal(size=(b, 4)), jnp.float32),
+    }
+
+
+def test_shuffled_view_gives_every_environment_another_ones_cloud():
+    b = 5
+    obs = _cloud_obs(b)
+    shuffle = jax.jit(lambda o, k: evaluate.view_obs(o, jnp.int32(evaluate.VIEWS.index("shuffled")), k))
+    shifts = set()
+    for t in range(12):
+        seen = shuffle(obs, jax.random.fold_in(jax.random.key(0), t))
+        np.testing.assert_array_equal(seen["qpos/torso"], obs["qpos/torso"])  # proprioception untouched
+        src = []
+        for i in range(b):
+            # The cloud of environment i is exactly one other environment's, xyz, rgb and mask together.
+            (j,) = [
+                j
+                for j in range(b)
+                if np.array_equal(seen[layout.POINTCLOUD_XYZ][i], obs[layout.POINTCLOUD_XYZ][j])
+            ]
+            assert j != i
+            np.testing.assert_array_equal(seen[layout.POINTCLOUD_RGB][i], obs[layout.POINTCLOUD_RGB][j])
+            np.testing.assert_array_equal(seen[layout.POINTCLOUD_MASK][i], obs[layout.POINTCLOUD_MASK][j])
+            src.append(j)
+        assert sorted(src) == list(range(b))  # a permutation: every cloud is shown once
+        shifts.add((src[0] - 0) % b)
+    assert len(shifts) > 1  # drawn anew at every step
+
+
+def test_zeroed_view_is_all_padding_after_the_shared_preprocessing():
+    from brs_jax import pointnet
+
+    obs = _cloud_obs(3)
+    seen = evaluate.view_obs(obs, jnp.int32(evaluate.VIEWS.index("zeroed")), jax.random.key(0))
+    xyz, rgb, valid = pointnet.preprocess_pointcloud(
+        seen[layout.POINTCLOUD_XYZ], seen[layout.POINTCLOUD_RGB], seen[layout.POINTCLOUD_MASK],
+        xyz_min=jnp.array([0.0, -1.0, -0.3]), xyz_max=jnp.array([2.0, 1.0, 1.5]), num_points=8,
+    )  # fmt: skip
+    assert not np.any(valid)
+    np.testing.assert_array_equal(xyz, 0.0)
+    np.testing.assert_array_equal(rgb, 0.0)
+    # The normal view is the identity; a goal is zeroed and shuffled like a cloud.
+    same = evaluate.view_obs(obs, jnp.int32(0), jax.random.key(0))
+    for k in obs:
+        np.testing.assert_array_equal(same[k], obs[k])
+    goal = {"goal": jnp.arange(6.0).reshape(2, 3), "qpos/torso": jnp.zeros((2, 4))}
+    np.testing.assert_array_equal(evaluate.view_obs(goal, jnp.int32(2), jax.random.key(0))["goal"], 0.0)
+    np.testing.assert_array_equal(
+        evaluate.view_obs(goal, jnp.int32(1), jax.random.key(0))["goal"], goal["goal"][::-1]
+    )
+
+
+def test_vision_check_runs_in_the_same_program(evaluator, bundle, env, policy_runs):
+    compiles = evaluator.compiles
+    results = evaluate.evaluate(
+        env, bundle, episodes=BATCH, seed=7, controllers=(evaluate.POLICY, evaluate.NOOP),
+        evaluator=evaluator, vision_check=True,
+    )  # fmt: skip
+    assert list(results) == ["policy", "policy-shuffled", "policy-zeroed", "noop"]
+    assert evaluator.compiles == compiles  # the view is an argument of the compiled program
+    normal = evaluator.run(evaluate.POLICY, bundle.params, BATCH, seed=7, videos=BATCH)
+    np.testing.assert_array_equal(normal.frames[0]["action"], policy_runs[0].frames[0]["action"])
+    for view in ("shuffled", "zeroed"):
+        other = evaluator.run(evaluate.POLICY, bundle.params, BATCH, seed=7, view=view, videos=BATCH)
+        assert other.controller == f"policy-{view}"
+        np.testing.assert_array_equal(other.frames[0]["qpos"][0], normal.frames[0]["qpos"][0])  # same episode
+        assert not np.allclose(other.frames[0]["action"], normal.frames[0]["action"])  # it saw something else
+    reports = {name: ro.summary() for name, ro in results.items()}
+    vc = evaluate.vision_check_summary(reports)
+    assert set(vc["success"]) == {"normal", "shuffled", "zeroed"}
+    with pytest.raises(ValueError, match="batch of >= 2"):
+        evaluate.Evaluator(env, {"noop": evaluate.NoopController(env.norm_stats)}, 1).run(
+            "noop", view="shuffled"
+        )
+
+
 # --- outputs ------------------------------------------------------------------------------------------------
 def test_summary_json_plot_and_videos(tmp_path, env, policy_runs):
     policy, _, noop = (dataclasses.replace(r, frames=r.frames[:1]) for r in policy_runs)  # a video each

@@ -32,7 +32,11 @@ class Expert:
 
 def make_expert(env: R1Env) -> Expert:
     """The scripted expert of ``env``'s task."""
-    builders = {"wipe_table": wipe_table_expert, "put_box_on_shelf": put_box_on_shelf_expert}
+    builders = {
+        "wipe_table": wipe_table_expert,
+        "put_box_on_shelf": put_box_on_shelf_expert,
+        "lift_box": put_box_on_shelf_expert,  # its first five phases; the episode ends once the box is up
+    }
     env = getattr(env, "unwrapped", env)
     if env.name not in builders:
         raise KeyError(f"no expert for task {env.name!r}; available: {sorted(builders)}")

@@ -80,7 +80,7 @@ class PutBoxOnShelf(R1Env):
     config: PutBoxOnShelfConfig
 
     def __init__(self, config: PutBoxOnShelfConfig | None = None) -> None:
-        super().__init__(config or PutBoxOnShelfConfig())
+        super().__init__(config or self.config_class())
         m = self.mj_model
         self.box_body = m.body("box").id
         self.box_geom = m.geom("box").id

@@ -1,0 +1,77 @@
+"""``lift_box``: the first half of ``put_box_on_shelf`` as a short whole-body task that needs vision.
+
+The R1 starts in front of a box on the floor. It must drive to the box (base), squat (torso), squeeze the box
+between both grippers (both arms) and stand up with it. The box's position (0.45 m × 0.5 m), yaw and size are
+random per episode and appear only in the point cloud: proprioception carries no trace of them, so a policy
+that does not look cannot know where to go. The rest of the scene (bookcase, crate, bin) is random too and
+stays as clutter in the cloud.
+
+Same scene, physics, grasp welds and expert as ``put_box_on_shelf`` (this class only changes the ranges, the
+horizon, the crop box and the success test); success: the box is held and its bottom is ``lift_height``
+above the floor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from brs_jax import layout
+from brs_jax.sim.env_base import State
+from brs_jax.sim.pointcloud import PointCloudConfig
+from brs_jax.sim.tasks.put_box_on_shelf import PutBoxOnShelf, PutBoxOnShelfConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class LiftBoxConfig(PutBoxOnShelfConfig):
+    # The expert needs 80–110 steps (docs/sim.md "lift_box"); 150 leaves a learned policy room to hesitate.
+    episode_steps: int = 150
+    # The robot's start yaw is narrower than put_box_on_shelf's so that the box is inside the head camera's
+    # 110° field of view at the first step wherever it lies.
+    robot_xy: float = 0.15
+    robot_yaw: float = 0.2
+    box_x: tuple[float, float] = (0.95, 1.4)
+    box_y: tuple[float, float] = (-0.25, 0.25)
+    box_yaw: float = 0.35
+    # 2,208 rays (head 48 × 30, wrists 24 × 16 each), a random 512 of those that hit inside the crop box: the
+    # cloud the recipe's PointNet reads as it is (configs/lift_box_pointcloud_cpu.py), in training and in
+    # closed loop alike, as the robot's fusion node hands the policy its final point count.
+    pointcloud: PointCloudConfig = dataclasses.field(
+        default_factory=lambda: PointCloudConfig(head_rays=(48, 30), wrist_rays=(24, 16), num_points=512)
+    )
+    lift_height: float = 0.1  # m of box bottom above the floor that counts as lifted
+
+
+class LiftBox(PutBoxOnShelf):
+    name = "lift_box"
+    config_class = LiftBoxConfig
+    render_camera = ((2.6, -60.0, -25.0), (0.7, 0.0, 0.4))
+
+    config: LiftBoxConfig
+
+    def _task_spec(self) -> layout.TaskSpec:
+        # Robot frame: the box is 0.5–1.7 m ahead and up to ±0.8 m aside; it is lifted to ~1 m.
+        return layout.TaskSpec(
+            pcd_x_range=(0.0, 1.9), pcd_y_range=(-0.9, 0.9), pcd_z_range=(-0.3, 1.4),
+            horizon_steps=self.config.episode_steps,
+        )  # fmt: skip
+
+    @property
+    def sub_tasks(self) -> tuple[str, ...]:
+        return ("reached", "grasped", "lifted")
+
+    def _task_evaluate(
+        self, state: State, data: mjx.Data, task: dict[str, Any], in_contact: jax.Array
+    ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array], dict[str, Any]]:
+        p, _ = self.box_pose(data)
+        half = task["box_half"]
+        reached = self._grasp_possible(data, task)
+        grasped = task["grasped"]
+        lifted = grasped & (p[2] - half[2] > self.config.lift_height)
+        hands = data.site_xpos[self.grip_sites]
+        reward = -0.1 * jnp.mean(jnp.linalg.norm(hands - p, axis=-1)) + 0.3 * grasped + 1.0 * lifted
+        return reward, lifted, {"reached": reached, "grasped": grasped, "lifted": lifted}, task
