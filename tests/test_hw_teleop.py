@@ -26,6 +26,7 @@ from tests.hw.servo_emulator import ADDR_GOAL_CURRENT, barrier, make_joylo_emula
 AXIS = AxisCalibration((1950, 2050), (600, 3500))
 STICKS = StickCalibration({s: {"horizontal": AXIS, "vertical": AXIS} for s in ("left", "right")})
 SIGNS = {"left": (-1, -1, 1, 1, 1, 1), "right": (-1, -1, 1, 1, -1, 1)}
+RGBD = (64, 36)  # the simulated ZED images recorded with save_rgbd (small: the session is real time)
 
 
 class Operator:
@@ -76,7 +77,7 @@ def teleop_session(tmp_path_factory):
 
     tmp_path = tmp_path_factory.mktemp("teleop")
 
-    backend = SimR1Backend("wipe_table", seed=1)
+    backend = SimR1Backend("wipe_table", seed=1, rgbd=RGBD)
     robot = R1Interface(backend, SafetyConfig(home_speed=4.0, torso_speed=2.0)).start()
     emu = make_joylo_emulator().start()
     for k in range(12):
@@ -84,7 +85,9 @@ def teleop_session(tmp_path_factory):
     station, hids, _bus = make_station(emu)
     op = Operator(emu, hids)
     rec = Recorder(
-        str(tmp_path / "rec"), extra_attrs={keys.ATTR_TASK_SPEC: task_spec_to_json(backend.task_spec)}
+        str(tmp_path / "rec"),
+        extra_attrs={keys.ATTR_TASK_SPEC: task_spec_to_json(backend.task_spec)},
+        save_rgbd=True,
     )
     teleop = Teleop(robot, station, rec)
     try:
@@ -148,6 +151,15 @@ def test_scripted_teleop_in_the_simulated_r1_records_an_episode_that_verifies(te
         measured = f[keys.joint_state("right_arm")][()]
         assert f[keys.joint_state("left_arm")].shape == (attrs["horizon"], 6)
         assert f[keys.GOAL].shape == (attrs["horizon"], 3)
+        # What the reference's post_process.py adds, and the cameras of save_rgbd (merge_data_files.py).
+        assert f[keys.ODOM_BASE_VELOCITY].shape == (attrs["horizon"], 3)
+        assert all(f[keys.link_pose(k)].shape == (attrs["horizon"], 7) for k in keys.LINK_POSE_NAMES)
+        for cam in keys.CAMERAS:
+            rgb, depth = f[keys.rgb_image(cam)], f[keys.depth_image(cam)][()]
+            assert rgb.shape == (attrs["horizon"], RGBD[1], RGBD[0], 3) and rgb.dtype == np.uint8
+            assert depth.shape == rgb.shape[:3] and depth.dtype == np.float32
+            assert np.isfinite(depth).any() and np.nanmin(depth) > 0  # things in range; NaN elsewhere
+        assert len(np.unique(f[keys.rgb_image("head")][-1].reshape(-1, 3), axis=0)) > 10  # a picture
     # The action is the operator's command: JoyLo's wrist roll ramp (0.5 rad/s on joint 6, sign +1).
     t = np.arange(len(right)) / attrs["recording_freq"]
     slope = np.polyfit(t, right[:, 5] - NEUTRAL["right_arm"][5], 1)[0]

@@ -8,11 +8,15 @@ controller tick followed by ``PhysicsConfig.substeps`` native ``mj_step`` calls,
 
 Odometry is reported like the T265's raw stream (velocities in the pose-tracking frame, which is yawed 180°
 at the rear), so recordings post-process exactly as real ones; a task's goal (state-based tasks) comes with
-the state in the base-COM frame.
+the state in the base-COM frame. With ``rgbd=(width, height)`` the three ZED cameras are rendered
+(``brs_jax.sim.cameras.ZedCameras``, lit) on their own thread at ``rgbd_hz`` from a copy of the newest state
+and come with it as ``RobotState.images`` (depth outside a camera's range is NaN, as the ZED reports it), for
+``Recorder(save_rgbd=True)``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from typing import Any
@@ -22,6 +26,7 @@ import numpy as np
 
 from brs_jax import layout
 from brs_jax.data.lowdim import T265_TO_BASE_ROTATION, odom_to_base_velocity
+from brs_jax.hw.looping import PeriodicThread
 from brs_jax.hw.robot import ARM_SIDES, Command, GripperState, JointGroupState, OdomState, RobotState
 
 _GROUP_SLICES = {"torso": slice(0, 4), "left_arm": slice(4, 10), "right_arm": slice(10, 16)}
@@ -30,7 +35,15 @@ _GROUP_SLICES = {"torso": slice(0, 4), "left_arm": slice(4, 10), "right_arm": sl
 class SimR1Backend:
     """``SimR1Backend("wipe_table", seed=0)``: one simulated R1 for :class:`R1Interface`."""
 
-    def __init__(self, task: str = "wipe_table", *, seed: int = 0, config: Any = None) -> None:
+    def __init__(
+        self,
+        task: str = "wipe_table",
+        *,
+        seed: int = 0,
+        config: Any = None,
+        rgbd: tuple[int, int] | None = None,
+        rgbd_hz: float = layout.POLICY_HZ,
+    ) -> None:
         import jax
         import jax.numpy as jnp
 
@@ -76,6 +89,41 @@ class SimR1Backend:
         self._state = self._read_state()
         # Compile the tick now (not in the first real-time tick).
         self._control(self._cs, self._cs.upper, np.zeros(3, np.float32), np.zeros(2, np.float32))
+        self._images: dict[str, dict[str, Any]] | None = None
+        self._cameras: Any = None
+        self._camera_thread = None
+        if rgbd is not None:
+            # The GL context belongs to the thread that makes it: the renderer is built on its own thread.
+            self._camera_thread = PeriodicThread(
+                "sim-zed-cameras", rgbd_hz, lambda: self._render(rgbd)
+            ).start()
+
+    @property
+    def camera_error(self) -> BaseException | None:
+        """Why the camera thread stopped (e.g. no offscreen GL), or None."""
+        return None if self._camera_thread is None else self._camera_thread.error
+
+    def _render(self, size: tuple[int, int]) -> None:
+        from brs_jax.sim.cameras import ZedCameras
+        from brs_jax.sim.pointcloud import default_cameras
+
+        if self._cameras is None:
+            cams = default_cameras()
+            self._cameras = ZedCameras(self.env, cams, size={k: size for k in ("head", "left_wrist", "right_wrist")},
+                                       shading="lit")  # fmt: skip
+        cams = self._cameras
+        with self._step_lock:
+            for field in ("qpos", "mocap_pos", "mocap_quat"):
+                getattr(cams.data, field)[:] = getattr(self.data, field)
+            stamp = self._t0 + self.data.time
+        mujoco.mj_forward(cams.model, cams.data)
+        images = {}
+        for cam, (rgb, depth) in cams.render().items():
+            intr = cams.intrinsics[cam]
+            depth = np.where((depth >= intr.near) & (depth <= intr.far), depth, np.nan).astype(np.float32)
+            images[cam] = {"rgb": rgb, "depth": depth, "stamp": stamp}
+        with self._lock:
+            self._images = images
 
     # --- Backend -------------------------------------------------------------------------------------
     def send(self, command: Command) -> None:
@@ -94,14 +142,17 @@ class SimR1Backend:
 
     def state(self) -> RobotState | None:
         with self._lock:
-            return self._state
+            if self._images is None:
+                return self._state
+            return dataclasses.replace(self._state, images=self._images)
 
     @property
     def connected(self) -> bool:
         return True
 
     def close(self) -> None:
-        pass
+        if self._camera_thread is not None:
+            self._camera_thread.stop()
 
     # --- state ---------------------------------------------------------------------------------------
     def _read_state(self) -> RobotState:

@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import logging
 import os
+import re
 import sys
 import threading
 import time
@@ -452,6 +453,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-record", action="store_true", help="teleoperate without the recorder")
     p.add_argument(
+        "--save-rgbd",
+        action="store_true",
+        help="also record the three cameras' rgb and depth (obs/rgb/*, obs/depth/*, as the reference's "
+        "save_rgbd; the simulated R1 renders them); --robot sim only for now",
+    )
+    p.add_argument(
+        "--rgbd-size",
+        default="320x180",
+        help="WIDTHxHEIGHT of the simulated cameras' images for --save-rgbd",
+    )
+    p.add_argument(
         "--home-speed",
         type=float,
         default=SafetyConfig().home_speed,
@@ -520,7 +532,8 @@ def _make_robot(args: argparse.Namespace) -> tuple[R1Interface, dict]:
         from brs_jax.data.taskspec import task_spec_to_json
         from brs_jax.hw.sim_backend import SimR1Backend
 
-        backend = SimR1Backend(args.task, seed=args.seed)
+        rgbd = tuple(int(v) for v in args.rgbd_size.lower().split("x")) if args.save_rgbd else None
+        backend = SimR1Backend(args.task, seed=args.seed, rgbd=rgbd)
         # Recordings of the simulator carry its TaskSpec, so conversion and training normalise as the env.
         return R1Interface(backend, safety), {keys.ATTR_TASK_SPEC: task_spec_to_json(backend.task_spec)}
     from brs_jax.hw.ros_backend import RosR1Backend
@@ -565,9 +578,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.robot == "real" and args.input != "joylo":
         print("the keyboard/gamepad fallback drives the simulated R1 only (--robot sim)", file=sys.stderr)
         return 2
+    if args.robot == "real" and args.save_rgbd:
+        print("--save-rgbd: the real R1's backend does not subscribe to the ZED images yet", file=sys.stderr)
+        return 2
+    if args.save_rgbd and not re.fullmatch(r"\d+x\d+", args.rgbd_size.lower()):
+        print(f"--rgbd-size must be WIDTHxHEIGHT, e.g. 320x180, got {args.rgbd_size!r}", file=sys.stderr)
+        return 2
     device = _make_device(args)
     robot, attrs = _make_robot(args)
-    recorder = None if args.no_record else Recorder(args.data_folder, extra_attrs=attrs)
+    recorder = None
+    if not args.no_record:
+        recorder = Recorder(args.data_folder, extra_attrs=attrs, save_rgbd=args.save_rgbd)
     teleop = Teleop(robot, device, recorder, TeleopConfig(engage_tolerance=args.engage_tolerance))
     try:
         robot.start()
