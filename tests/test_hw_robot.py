@@ -282,3 +282,12 @@ def test_deployment_start_waits_for_the_operator_then_homes_to_the_start_pose():
     finally:
         r1.close()
     assert r1.homed
+
+
+def test_client_cli_takes_the_deployment_settings_of_a_reference_task():
+    from brs_jax import client
+
+    help_text = client.build_parser().format_help()
+    assert "--yes" in help_text and "REFERENCE_TASKS" in help_text
+    with pytest.raises(SystemExit, match="not a reference task"):  # before any connection is tried
+        client.main(["--robot", "real", "--task", "wipe_table", "--yes"])
