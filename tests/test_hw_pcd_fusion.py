@@ -291,3 +291,30 @@ def test_fusion_node_runs_at_its_rate(rng):
             node.stop()
             client.close()
     assert node.error is None and 10.0 < rate <= 22.0  # 20 Hz target; slower only on a loaded machine
+
+
+def test_the_command_line_process_publishes_and_survives_a_malformed_cloud(rng, capsys):
+    import json
+    import threading
+
+    poses = pf.camera_poses([0, 0, 0, 0], NEUTRAL["left_arm"], NEUTRAL["right_arm"])
+    clouds, _ = synthetic_zed(poses, rng, shape=(60, 80))
+    with RosbridgeStandIn() as standin:
+        result = {}
+        argv = ["--rosbridge", standin.url, "--task", "put_items_onto_shelves", "--seconds", "2.5"]
+        proc = threading.Thread(target=lambda: result.setdefault("rc", pf.main(argv)))
+        proc.start()
+        assert wait_until(lambda: len(standin.subs) == 6, LIVENESS_S)
+        publish_hdas(standin, 1.0, [0, 0, 0, 0], NEUTRAL["left_arm"], NEUTRAL["right_arm"])
+        for cam, m in clouds.items():
+            standin.publish(msgs.ZED_POINTCLOUD[cam], m)
+        assert wait_until(lambda: len(standin.messages(msgs.FUSED_POINTCLOUD)) >= 3, LIVENESS_S)
+        time.sleep(0.05)  # past the camera subscription's 33 ms throttle
+        standin.publish(msgs.ZED_POINTCLOUD["head"], {**clouds["head"], "fields": []})  # no x, y, z, rgb
+        n = len(standin.messages(msgs.FUSED_POINTCLOUD))
+        assert wait_until(lambda: len(standin.messages(msgs.FUSED_POINTCLOUD)) >= n + 3, LIVENESS_S)
+        proc.join(LIVENESS_S)
+    assert result["rc"] == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["error"] is None and summary["callback_errors"] == 1  # rejected; the fusion went on
+    assert summary["cycles"] == len(standin.messages(msgs.FUSED_POINTCLOUD)) and standin.errors == []

@@ -335,8 +335,7 @@ class FusionNode:
         self._clock = clock
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
-        self._clouds: dict[str, Mapping[str, Any]] = {}
-        self._views: dict[str, tuple[int, msgs.PointCloud2View]] = {}
+        self._clouds: dict[str, msgs.PointCloud2View] = {}
         self._joints: dict[str, np.ndarray] = {}
         self._latest: dict[str, Any] | None = None
         self._inside = 0.0
@@ -354,8 +353,11 @@ class FusionNode:
 
     def _on_cloud(self, cam: str) -> Callable[[Mapping[str, Any]], None]:
         def cb(m: Mapping[str, Any]) -> None:
-            with self._lock:  # decoded in the fusion cycle, only the newest of each camera
-                self._clouds[cam] = m
+            # Checked here, so that a malformed message is rejected (the client counts it) and the last good
+            # one stays; its points are decoded in the fusion cycle, and only the newest of each camera.
+            view = msgs.PointCloud2View(m, msgs.ZED_POINTCLOUD[cam])
+            with self._lock:
+                self._clouds[cam] = view
 
         return cb
 
@@ -378,21 +380,13 @@ class FusionNode:
                 JOINT_TOPICS[g] for g in JOINT_GROUPS if g not in self._joints
             ]
 
-    def _view(self, cam: str, m: Mapping[str, Any]) -> msgs.PointCloud2View:
-        cached = self._views.get(cam)
-        if cached is None or cached[0] != id(m):
-            cached = (id(m), msgs.PointCloud2View(m, msgs.ZED_POINTCLOUD[cam]))
-            self._views[cam] = cached
-        return cached[1]
-
     def step(self) -> dict[str, Any] | None:
         """One cycle: fuse the newest inputs, publish, keep the result. None until every input has arrived."""
         with self._lock:
             if len(self._clouds) < len(CAMERA_CHAINS) or len(self._joints) < len(JOINT_GROUPS):
                 return None
-            clouds, joints = dict(self._clouds), dict(self._joints)
+            views, joints = {cam: self._clouds[cam] for cam in CAMERA_CHAINS}, dict(self._joints)
         t0 = time.perf_counter()
-        views = {cam: self._view(cam, clouds[cam]) for cam in CAMERA_CHAINS}
         poses = camera_poses(joints["torso"], joints["left_arm"], joints["right_arm"])
         out = fuse(views, poses, self.cfg, self._rng, self._inside)
         self._inside = out.inside_fraction
@@ -514,7 +508,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.monotonic()
     try:
         while node.error is None and (args.seconds is None or time.monotonic() - t0 < args.seconds):
-            time.sleep(2.0)
+            time.sleep(
+                2.0 if args.seconds is None else max(0.0, min(2.0, args.seconds - (time.monotonic() - t0)))
+            )
             waiting = node.waiting_for()
             status = f"waiting for {waiting}" if waiting else (
                 f"{node.achieved_hz:.1f} Hz, cycle {np.median(node.cycle_ms or [0]):.1f} ms")  # fmt: skip
