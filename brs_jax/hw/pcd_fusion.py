@@ -15,8 +15,9 @@ The random subset is drawn without decoding whole clouds: a uniform random set o
 cameras (sized from the fraction inside the box last cycle) is decoded, moved and cropped, and N of the
 candidates inside the box are kept. Candidates are a uniform subset, so those inside the box are a uniform
 subset of all points inside it, and N of them are exactly the reference's random choice; when too few
-candidates fall inside, the cycle decodes everything instead. That keeps a cycle at a few milliseconds for
-three 640 × 360 clouds, whose base64 decoding alone would take longer than a 30 Hz period here.
+candidates fall inside, the cycle decodes everything instead. A cycle over three 640 × 360 clouds then takes
+12–26 ms on the 2-core development VM (``bench_hw.py``), where decoding the three clouds' base64 alone takes
+60–85 ms, more than two 30 Hz periods.
 
 The crop box and N must be the policy's: :func:`check_policy_crop` compares them with a served policy's
 (``--policy-url``) and a ``--spatial-cutoff`` with the task's, and refuses to start on a difference unless
@@ -176,7 +177,7 @@ class FusedCloud:
 
 
 def transform_points(xyz: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(M, 3) float32 points → ``pose @ [xyz; 1]`` (float32: µm rounding at metres, and twice as fast)."""
+    """(M, 3) float32 points → ``pose @ [xyz; 1]``, in float32 (rounding ~0.1 µm at a few metres)."""
     rot, t = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
     return xyz @ rot.T + t
 
