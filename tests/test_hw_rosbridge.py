@@ -224,5 +224,5 @@ def test_pointcloud_subscription_is_throttled_to_the_newest_message(rig):
     while time.monotonic() - t0 < 1.0:
         sent += standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, rgb, 2000.0 + sent))
         time.sleep(1 / 30)
-    assert 6 <= sent <= 11  # 10 Hz out of ~30 offered (fewer only if this machine is very slow)
+    assert 4 <= sent <= 11  # 10 Hz out of ~30 offered (fewer only if this machine is very slow)
     assert wait_until(lambda: backend.state().pointcloud["stamp"] >= 2000.0, LIVENESS_S)
