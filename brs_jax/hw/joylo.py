@@ -433,8 +433,7 @@ class BilateralLoop:
 
     @property
     def achieved_hz(self) -> float:
-        loop = None if self._thread is None else self._thread.loop
-        return 0.0 if loop is None else loop.achieved_hz()
+        return 0.0 if self._thread is None else self._thread.achieved_hz
 
     def stop(self) -> None:
         if self._thread is not None:

@@ -100,6 +100,11 @@ class PeriodicThread:
                 return
             self.loop.sleep()
 
+    @property
+    def achieved_hz(self) -> float:
+        """The rate the thread achieves (0 before it has run twice)."""
+        return 0.0 if self.loop is None else self.loop.achieved_hz()
+
     def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:

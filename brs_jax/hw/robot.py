@@ -430,7 +430,7 @@ class R1Interface:
 
     @property
     def tick_hz(self) -> float:
-        return 0.0 if self._thread is None or self._thread.loop is None else self._thread.loop.achieved_hz()
+        return 0.0 if self._thread is None else self._thread.achieved_hz
 
     # --- getters (robot units) -----------------------------------------------------------------------
     def state(self) -> RobotState:
