@@ -275,13 +275,16 @@ def test_deployment_start_waits_for_the_operator_then_homes_to_the_start_pose():
     assert "start the policy" in second and sent_after > 0 and r1.homed
     for g, q in spec.start_pose.items():
         np.testing.assert_allclose(robot.q[g], q, atol=1e-3)
-    # Scripted (--yes): no prompt at all.
-    r1 = R1Interface(KinematicRobot(START), SafetyConfig(home_speed=4.0, torso_speed=2.0))
+    assert robot.sent[-1].gripper_strokes["left"] == pytest.approx(0.5 + 0.9 * (90.0 - 0.5))
+    # Scripted (--yes): no prompt at all; a task without a start pose homes to neutral, grippers as they are.
+    robot = KinematicRobot(START)
+    r1 = R1Interface(robot, SafetyConfig(home_speed=4.0, torso_speed=2.0))
     try:
-        start_for_deployment(r1, spec, confirm=None, timeout_s=30)
+        start_for_deployment(r1, layout.TaskSpec((0, 1), (0, 1), (0, 1)), confirm=None, timeout_s=30)
     finally:
         r1.close()
-    assert r1.homed
+    assert r1.homed and robot.sent[-1].gripper_strokes["left"] == 90.0  # KinematicRobot's measured stroke
+    np.testing.assert_allclose(robot.q["torso"], NEUTRAL["torso"], atol=1e-3)
 
 
 def test_client_cli_takes_the_deployment_settings_of_a_reference_task():

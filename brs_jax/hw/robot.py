@@ -176,14 +176,16 @@ def start_for_deployment(
     state_timeout_s: float = 10.0,
 ) -> None:
     """The reference rollouts' reset: once the operator confirms (``confirm(prompt)`` returns; ``None``:
-    scripted, no questions), move slowly to the task's start pose (the neutral pose if it has none) with the
-    grippers at ``layout.START_GRIPPER_CLOSEDNESS``, wait until there, and ask again before the policy runs.
+    scripted, no questions), move slowly to the task's start pose with the grippers at
+    ``layout.START_GRIPPER_CLOSEDNESS`` (a task without one: the neutral pose, grippers as they are — a
+    simulated task may start holding its tool), wait until there, and ask again before the policy runs.
     Nothing is sent to the robot before the first confirmation."""
     pose = spec.start_pose
     where = "the task's start pose" if pose is not None else "the neutral pose"
     if confirm is not None:
         confirm(f"Press ENTER to move the R1 slowly to {where} ...")
-    r1.start(pose=pose, gripper=layout.START_GRIPPER_CLOSEDNESS, state_timeout_s=state_timeout_s)
+    gripper = layout.START_GRIPPER_CLOSEDNESS if pose is not None else None
+    r1.start(pose=pose, gripper=gripper, state_timeout_s=state_timeout_s)
     if not r1.wait_homed(timeout_s):
         raise RobotError(f"the R1 did not reach {where} within {timeout_s} s")
     if confirm is not None:
