@@ -174,6 +174,36 @@ def loader_steps(loader, step):
     )
 
 
+def test_points_outside_the_task_box_are_cropped_as_at_inference(tmp_path):
+    """Recordings keep their clouds as recorded; the cache drops what the policy's crop would drop."""
+    import h5py
+
+    from brs_jax import pointnet
+
+    path = tmp_path / "d.hdf5"
+    synthetic.write_synthetic_training_file(path, seed=4, num_demos=1, lengths=[12], num_points=(16, 16))
+    spec = layout.REFERENCE_TASKS[synthetic.SYNTHETIC_TASK]
+    with h5py.File(path, "a") as f:
+        (group,) = [g for g in f["data"].values()] if "data" in f else [f[k] for k in f]
+        xyz = group[keys.PCD_XYZ][()]
+        xyz[:, :5, 0] = spec.pcd_xyz_max[0] + 0.5  # five points per frame beyond the box's far x
+        group[keys.PCD_XYZ][...] = xyz
+        mask = group[keys.PCD_MASK][()].astype(bool)
+    cfg = DataConfig(paths=(str(path),), task=synthetic.SYNTHETIC_TASK, num_points=16, cache_dir=str(tmp_path / "c"),
+                     val_fraction=0.0, progress=False)  # fmt: skip
+    loader = TrainLoader(cfg, 2)
+    keep = mask & np.asarray(pointnet.crop_mask(xyz, spec.pcd_xyz_min, spec.pcd_xyz_max))
+    assert keep.sum() < mask.sum()
+    np.testing.assert_array_equal(loader.pointclouds.counts, keep.sum(axis=1))
+    lo, hi = np.asarray(spec.pcd_xyz_min), np.asarray(spec.pcd_xyz_max)
+    for t in range(len(xyz)):
+        got = loader.pointclouds.data[0, t].astype(np.float64)
+        want = 2 * (xyz[t][keep[t]] - lo) / (hi - lo) - 1
+        np.testing.assert_allclose(got[: len(want)], want, atol=2e-3)
+        assert not got[len(want) :].any() and np.abs(got).max() <= 1.0 + 1e-3
+    loader.close()
+
+
 def test_cache_is_built_once_and_rebuilt_when_a_file_changes(tmp_path):
     path = tmp_path / "d.hdf5"
     synthetic.write_synthetic_training_file(path, seed=2, num_demos=2, num_points=(3, 6))

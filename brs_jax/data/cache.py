@@ -3,9 +3,12 @@ array, so that a training batch is two fancy-indexed gathers from a memory map.
 
 Layout of ``pcd-<key>.npy``: (2, S, W, 3) float16 with [0] = xyz normalised by the task's box to [-1, 1] and
 [1] = rgb / 255; S = frames of all episodes in order (the episode index is the offsets of the loader),
-W = max(num_points, most real points in any frame). Each row holds the frame's real points first, in recorded
-order, then zeros: exactly the reference's zero padding in normalised space. ``pcd-<key>-counts.npy`` holds the
-real-point count per frame (the loader random-subsets frames with more than num_points, as the reference).
+W = max(num_points, most real points in any frame). Each row holds the frame's real points inside the task's
+box first, in recorded order, then zeros: exactly the reference's zero padding in normalised space.
+``pcd-<key>-counts.npy`` holds that point count per frame (the loader random-subsets frames with more than
+num_points, as the reference). Points outside the box are dropped here with the policy's own crop
+(``pointnet.crop_mask``), so training sees what inference sees whatever crop the recording was made with
+(recordings keep their clouds as recorded; the reference's Jetson node crops with its own cutoff).
 
 The key hashes the source files' paths, sizes and mtimes, num_points and the box, so a changed file or task
 makes a new cache; ``pcd-<key>.json`` is written last and marks a complete cache. Every file is written to a
@@ -27,7 +30,7 @@ from tqdm import tqdm
 from brs_jax.data import keys
 from brs_jax.data.h5io import DataError, EpisodeRef, open_group, temp_path_beside
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: points outside the task's box are dropped
 _CHUNK_FRAMES = 256
 DEFAULT_CACHE_DIR = os.environ.get(
     "BRS_JAX_DATA_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "brs_jax", "data")
@@ -93,6 +96,7 @@ def _try_open(base: str, payload: dict) -> PointCloudCache | None:
 
 
 def _frame_counts(refs: Sequence[EpisodeRef]) -> np.ndarray:
+    """Real points per frame as recorded (an upper bound of the count inside the box)."""
     out = []
     for r in refs:
         with h5py.File(r.path, "r") as f:
@@ -111,7 +115,7 @@ def open_or_build(
 ) -> PointCloudCache:
     """The cache of ``refs`` (in this order), built now if no valid one exists in ``cache_dir``."""
     # Lazy: the shared host-side normaliser lives beside the jax ops; only building the cache needs it.
-    from brs_jax.pointnet import normalize_pointcloud_np
+    from brs_jax.pointnet import crop_mask_np, normalize_pointcloud_np
 
     cache_dir = cache_dir or DEFAULT_CACHE_DIR
     os.makedirs(cache_dir, exist_ok=True)
@@ -125,8 +129,6 @@ def open_or_build(
     width = max(int(num_points), int(counts.max(initial=0)))
     tmp_counts, tmp_data = temp_path_beside(base + "-counts.npy"), temp_path_beside(base + ".npy")
     try:
-        with open(tmp_counts, "wb") as fh:  # a file object: np.save would append ".npy" to a name
-            np.save(fh, counts)
         data = np.lib.format.open_memmap(
             tmp_data, mode="w+", dtype=np.float16, shape=(2, len(counts), width, 3)
         )
@@ -143,6 +145,8 @@ def open_or_build(
                     if bad.any():
                         t = s + int(np.argwhere(bad)[0, 0])
                         raise DataError(f"{r.name}: {keys.PCD_XYZ!r} has NaN/inf in real points at step {t}")
+                    mask &= crop_mask_np(xyz, xyz_min, xyz_max)
+                    counts[row : row + e - s] = mask.sum(axis=1)
                     xyz_n, rgb_n = normalize_pointcloud_np(xyz, rgb, mask, xyz_min, xyz_max)
                     order = np.argsort(~mask, axis=1, kind="stable")[:, :width, None]  # real points first
                     n = order.shape[1]
@@ -153,6 +157,8 @@ def open_or_build(
         bar.close()
         data.flush()
         del data
+        with open(tmp_counts, "wb") as fh:  # a file object: np.save would append ".npy" to a name
+            np.save(fh, counts)
         _commit(tmp_counts, base + "-counts.npy")
         _commit(tmp_data, base + ".npy")
         tmp_meta = temp_path_beside(base + ".json")
