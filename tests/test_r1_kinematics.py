@@ -87,3 +87,25 @@ def test_link_poses_are_the_reference_post_processing_layout():
                                atol=1e-6)  # fmt: skip
     with pytest.raises(ValueError, match=r"left_arm joint positions must be \(T, 6\)"):
         link_poses({**groups, "left_arm": np.zeros((T, 5))})
+
+
+def test_the_collectors_link_poses_are_the_post_processings(rng):
+    """``sim.collect`` reads link poses off the simulator's sites; they equal :func:`link_poses` (the
+    reference post-processing's FK) of the same joints, with its quaternion convention."""
+    import mujoco
+
+    from brs_jax import mjx_env
+    from brs_jax.sim import collect
+
+    env = mjx_env.make("wipe_table")
+    d = mujoco.MjData(env.mj_model)
+    lo = np.array(layout.TORSO_LOW + layout.ARM_LOW * 2)
+    hi = np.array(layout.TORSO_HIGH + layout.ARM_HIGH * 2)
+    qs = rng.uniform(lo, hi, size=(3, 16))
+    for q in qs:
+        d.qpos[env.upper_qadr] = q
+        mujoco.mj_kinematics(env.mj_model, d)
+        got = collect._link_poses(env, d.site_xpos[None], d.site_xmat[None])
+        want = link_poses({"torso": q[None, :4], "left_arm": q[None, 4:10], "right_arm": q[None, 10:]})
+        for k in r1_kinematics.LINK_POSE_FRAMES:
+            np.testing.assert_allclose(got[k], want[k], atol=1e-6, err_msg=k)  # float32 storage

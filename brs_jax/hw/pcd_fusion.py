@@ -3,13 +3,14 @@ published on ``/r1_jetson/fused_pcd`` as the reference's Jetson node does (brs-c
 ``hardware_spec.md`` e), without ROS, rospy or PyBullet.
 
 Each cycle (30 Hz by default) takes the newest message of each input (no time synchronisation, as the
-reference), places each camera with forward kinematics of the R1 data the simulator is built from
-(``r1_kinematics.json``: the chains ``head_camera``, ``left_wrist_camera``, ``right_wrist_camera``, in the
-base-COM frame of recorded data, ``hardware_spec.md`` d), moves every point into that frame, crops to the
-task's box (``layout.TaskSpec``, with ``pointnet.crop_mask``), and, when more points remain than the policy's
-N, downsamples: a uniformly random N-subset (the reference's default) or farthest-point sampling
-(``pointnet.farthest_point_sample``). The output is what the reference publishes: ``PointCloud2`` with
-fields x, y, z, rgb (float32, colour 0x00RRGGBB), height 1, width ≤ N, frame ``base_link``.
+reference), places each camera with the forward kinematics of :mod:`brs_jax.r1_kinematics` (the R1 data the
+simulator is built from, ``r1_kinematics.json``; the camera frames at the tips of its chains ``head_camera``,
+``left_wrist_camera``, ``right_wrist_camera``), in the base-COM frame of recorded data (``hardware_spec.md``
+d), moves every point into that frame, crops to the task's box (``layout.TaskSpec``, with
+``pointnet.crop_mask``), and, when more points remain than the policy's N, downsamples: a uniformly random
+N-subset (the reference's default) or farthest-point sampling (``pointnet.farthest_point_sample``). The
+output is what the reference publishes: ``PointCloud2`` with fields x, y, z, rgb (float32, colour
+0x00RRGGBB), height 1, width ≤ N, frame ``base_link``.
 
 The random subset is drawn without decoding whole clouds: a uniform random set of candidate pixels of all
 cameras (sized from the fraction inside the box last cycle) is decoded, moved and cropped, and N of the
@@ -42,26 +43,17 @@ from typing import Any, Literal
 import jax
 import numpy as np
 
-from brs_jax import layout, pointnet
+from brs_jax import layout, pointnet, r1_kinematics
 from brs_jax.hw import ros_msgs as msgs
 from brs_jax.hw.looping import PeriodicThread
 from brs_jax.hw.rosbridge import RosbridgeClient
-from brs_jax.sim import r1
 
 log = logging.getLogger(__name__)
 
-# The reference's camera keys → the R1 kinematic chain of each camera's ROS body frame (x forward, z up: the
-# frame of the ZED driver's ``point_cloud/cloud_registered``).
-CAMERA_CHAINS = {
-    "head": "head_camera",
-    "left_wrist": "left_wrist_camera",
-    "right_wrist": "right_wrist_camera",
-}
 # HDAS feedback topics and how many leading positions the kinematics reads (the reference's ``position[:6]``).
-JOINT_GROUPS = {"torso": 4, "left_arm": 6, "right_arm": 6}
+JOINT_GROUPS = {g: len(names) for g, names in r1_kinematics.JOINT_GROUPS.items()}
 JOINT_TOPICS = {"torso": msgs.TORSO_FEEDBACK, "left_arm": msgs.ARM_FEEDBACK["left"],
                 "right_arm": msgs.ARM_FEEDBACK["right"]}  # fmt: skip
-_GROUP_JOINTS = {"torso": r1.TORSO_JOINTS, "left_arm": r1.LEFT_ARM_JOINTS, "right_arm": r1.RIGHT_ARM_JOINTS}
 
 
 class CropMismatch(ValueError):
@@ -69,67 +61,34 @@ class CropMismatch(ValueError):
 
 
 # --- forward kinematics ----------------------------------------------------------------------------------------
-def _axis_angle(axis: np.ndarray, q: float) -> np.ndarray:
-    """Rotation by ``q`` about the unit ``axis`` (Rodrigues)."""
-    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + np.sin(q) * k + (1.0 - np.cos(q)) * (k @ k)
-
-
-@functools.cache
-def _chain(name: str) -> tuple[tuple[str, str, np.ndarray, np.ndarray | None], ...]:
-    """(joint, type, origin 4 × 4, axis) along a chain of ``r1_kinematics.json``, from ``base_link`` on."""
-    kin = r1.kinematics()
-    if name not in kin["chains"]:
-        raise KeyError(f"r1_kinematics.json has no chain {name!r}; chains: {sorted(kin['chains'])}")
-    joints = {j["name"]: j for j in kin["joints"]}
-    out = []
-    for jn in kin["chains"][name]["joints"]:
-        j = joints[jn]
-        origin = np.eye(4)
-        origin[:3, :3] = r1.rpy_to_mat(j["origin"]["rpy"])
-        origin[:3, 3] = j["origin"]["xyz"]
-        axis = None if j["axis"] is None else np.asarray(j["axis"], np.float64)
-        out.append((jn, j["type"], origin, axis))
-    return tuple(out)
-
-
-def chain_pose(chain: str, q: Mapping[str, float]) -> np.ndarray:
-    """4 × 4 pose of a chain's tip link in the URDF ``base_link`` frame, for joint values ``q`` (by joint name;
-    revolute joints missing from ``q`` are at 0). float64, as the URDF: the product of joint origins and motions."""
-    pose = np.eye(4)
-    for name, kind, origin, axis in _chain(chain):
-        pose = pose @ origin
-        if kind in ("revolute", "continuous"):
-            pose[:3, :3] = pose[:3, :3] @ _axis_angle(axis, float(q.get(name, 0.0)))
-        elif kind == "prismatic":
-            pose[:3, 3] += pose[:3, :3] @ (axis * float(q.get(name, 0.0)))
-    return pose
-
-
 def joint_values(
     torso: Sequence[float], left_arm: Sequence[float], right_arm: Sequence[float]
-) -> dict[str, float]:
-    """The HDAS positions (torso 4, arms 6; longer messages are cut as the reference does) by joint name."""
-    out: dict[str, float] = {}
+) -> dict[str, np.ndarray]:
+    """The HDAS positions (torso 4, arms 6; longer messages are cut as the reference does) by joint name, each
+    a batch of one for :func:`brs_jax.r1_kinematics.frame_poses`."""
+    groups = {}
     for group, values in (("torso", torso), ("left_arm", left_arm), ("right_arm", right_arm)):
         v = np.asarray(values, np.float64).reshape(-1)
         need = JOINT_GROUPS[group]
         if v.size < need or not np.isfinite(v[:need]).all():
             raise ValueError(f"{group} joint positions: need {need} finite values, got {v.tolist()}")
-        out.update(zip(_GROUP_JOINTS[group], v[:need].tolist()))
-    return out
+        groups[group] = v[None, :need]
+    return r1_kinematics.joint_positions(groups)
 
 
 def camera_poses(
     torso: Sequence[float], left_arm: Sequence[float], right_arm: Sequence[float]
 ) -> dict[str, np.ndarray]:
-    """4 × 4 pose of each camera's body frame in the base-COM frame (the fused cloud's), keyed like
-    :data:`CAMERA_CHAINS`. The base-COM frame is ``base_link`` shifted by ``-r1.base_com_offset()``, axes equal."""
+    """4 × 4 pose of each camera's ROS body frame (x forward, z up: the frame of the ZED driver's
+    ``point_cloud/cloud_registered``) in the base-COM frame (the fused cloud's), keyed like
+    ``r1_kinematics.CAMERA_FRAMES``. The base-COM frame is ``base_link`` shifted by
+    ``-r1_kinematics.base_com_offset()``, axes equal."""
     q = joint_values(torso, left_arm, right_arm)
     poses = {}
-    for cam, chain in CAMERA_CHAINS.items():
-        pose = chain_pose(chain, q)
-        pose[:3, 3] -= r1.base_com_offset()
+    for cam, frame in r1_kinematics.CAMERA_FRAMES.items():
+        pos, rot = r1_kinematics.frame_poses(frame, q)
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rot[0], pos[0] - r1_kinematics.base_com_offset()
         poses[cam] = pose
     return poses
 
@@ -344,7 +303,7 @@ class FusionNode:
         self.cycles = 0
         self.cycle_ms: list[float] = []
         throttle = int(1000 / cfg.hz) if throttle_ms is None else throttle_ms
-        for cam in CAMERA_CHAINS:
+        for cam in msgs.ZED_CAMERAS:
             client.subscribe(msgs.ZED_POINTCLOUD[cam], msgs.POINTCLOUD2, self._on_cloud(cam),
                              throttle_ms=throttle, queue_length=1)  # fmt: skip
         for group, topic in JOINT_TOPICS.items():
@@ -377,16 +336,16 @@ class FusionNode:
     def waiting_for(self) -> list[str]:
         """The inputs that have not sent a message yet (empty: the fusion runs)."""
         with self._lock:
-            return [msgs.ZED_POINTCLOUD[c] for c in CAMERA_CHAINS if c not in self._clouds] + [
+            return [msgs.ZED_POINTCLOUD[c] for c in msgs.ZED_CAMERAS if c not in self._clouds] + [
                 JOINT_TOPICS[g] for g in JOINT_GROUPS if g not in self._joints
             ]
 
     def step(self) -> dict[str, Any] | None:
         """One cycle: fuse the newest inputs, publish, keep the result. None until every input has arrived."""
         with self._lock:
-            if len(self._clouds) < len(CAMERA_CHAINS) or len(self._joints) < len(JOINT_GROUPS):
+            if len(self._clouds) < len(msgs.ZED_CAMERAS) or len(self._joints) < len(JOINT_GROUPS):
                 return None
-            views, joints = {cam: self._clouds[cam] for cam in CAMERA_CHAINS}, dict(self._joints)
+            views, joints = {cam: self._clouds[cam] for cam in msgs.ZED_CAMERAS}, dict(self._joints)
         t0 = time.perf_counter()
         poses = camera_poses(joints["torso"], joints["left_arm"], joints["right_arm"])
         out = fuse(views, poses, self.cfg, self._rng, self._inside)
@@ -425,8 +384,7 @@ class FusionNode:
 
     @property
     def achieved_hz(self) -> float:
-        loop = None if self._thread is None else self._thread.loop
-        return 0.0 if loop is None else loop.achieved_hz()
+        return 0.0 if self._thread is None else self._thread.achieved_hz
 
     def stop(self) -> None:
         if self._thread is not None:

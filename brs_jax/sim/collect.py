@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from brs_jax import config, layout, mjx_env
+from brs_jax import config, layout, mjx_env, r1_kinematics
 from brs_jax.sim import controllers, experts
 from brs_jax.sim.env_base import R1Env, State
 
@@ -64,20 +64,8 @@ def _link_poses(env: R1Env, site_xpos: np.ndarray, site_xmat: np.ndarray) -> dic
         sid = env.site[site]
         pos = np.einsum("bij,bi->bj", r_base, site_xpos[:, sid] - p_base) - r1.base_com_offset()
         rot = np.einsum("bji,bjk->bik", r_base, site_xmat[:, sid].reshape(-1, 3, 3))
-        out[key] = np.concatenate([pos, _mat_to_quat_xyzw(rot)], axis=-1).astype(np.float32)
+        out[key] = np.concatenate([pos, r1_kinematics.mat_to_quat_xyzw(rot)], axis=-1).astype(np.float32)
     return out
-
-
-def _mat_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) → unit quaternions (..., 4) as (x, y, z, w)."""
-    w = np.sqrt(np.maximum(0.0, 1 + r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2])) / 2
-    x = np.sqrt(np.maximum(0.0, 1 + r[..., 0, 0] - r[..., 1, 1] - r[..., 2, 2])) / 2
-    y = np.sqrt(np.maximum(0.0, 1 - r[..., 0, 0] + r[..., 1, 1] - r[..., 2, 2])) / 2
-    z = np.sqrt(np.maximum(0.0, 1 - r[..., 0, 0] - r[..., 1, 1] + r[..., 2, 2])) / 2
-    x = np.copysign(x, r[..., 2, 1] - r[..., 1, 2])
-    y = np.copysign(y, r[..., 0, 2] - r[..., 2, 0])
-    z = np.copysign(z, r[..., 1, 0] - r[..., 0, 1])
-    return np.stack([x, y, z, w], axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
