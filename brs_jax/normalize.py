@@ -9,8 +9,9 @@ Reference conventions (``wbvima_spec.md`` a.2, e.2):
   * torso / arms: min-max with the fixed joint ranges to [-1, 1], not clipped (values far outside, beyond
     ``MAX_SPANS`` ranges from the interval, are clamped there first so that no finite input overflows);
   * mobile base action and odometry observation: min-max with the task's base-velocity range, clipped;
-  * grippers: binarised, stroke <= 50 mm is closed = +1, otherwise -1; un-normalised to the [0, 1]
-    "closedness" command of ``R1Interface`` (1.0 if the prediction is > 0, else 0.0).
+  * grippers: binarised, stroke <= 50 mm is closed = +1, otherwise -1 — actions compared as given (float64
+    recordings in float64), gripper states after a float32 cast, as the reference's dataset; un-normalised
+    to the [0, 1] "closedness" command of ``R1Interface`` (1.0 if the prediction is > 0, else 0.0).
 """
 
 from __future__ import annotations
@@ -74,9 +75,11 @@ class FieldNorm:
 
     def normalize(self, x: Any) -> Any:
         xp = _xp(x)
-        x = xp.asarray(x, dtype=xp.float32)
         if self.kind == "binary":
-            return xp.where(x <= self.threshold, 1.0, -1.0).astype(xp.float32)
+            # Compared in the input's own dtype, as the reference's dataset compares the stored float64 gripper
+            # actions: a float32 cast first would close a stroke just above the threshold.
+            return xp.where(xp.asarray(x) <= self.threshold, 1.0, -1.0).astype(xp.float32)
+        x = xp.asarray(x, dtype=xp.float32)
         low = np.asarray(self.low, np.float32)
         high = np.asarray(self.high, np.float32)
         if not self.clip:
@@ -289,7 +292,10 @@ class NormStats:
 
     def normalize_prop(self, raw: Mapping[str, Any]) -> Any:
         """Raw proprioception (``PROP_KEYS``; grippers as strokes, arms may carry extra columns) → (..., 21)."""
-        return _concat(self.prop, layout.PROP_KEYS, raw, "proprioception")
+        # The reference's dataset binarises gripper *states* after a float32 cast (actions: as stored).
+        f32 = {k: _xp(raw[k]).asarray(raw[k], dtype=_xp(raw[k]).float32)
+               for k, f in self.prop.items() if f.kind == "binary" and k in raw}  # fmt: skip
+        return _concat(self.prop, layout.PROP_KEYS, {**raw, **f32}, "proprioception")
 
     def normalize_goal(self, goal: Any) -> Any:
         if self.goal is None:

@@ -282,3 +282,35 @@ def test_iterate_raises_what_the_prefetch_thread_hit(dataset, monkeypatch):
         for s, _ in loader.iterate(0):
             got.append(s)
     assert got == [0, 1, 2]
+
+
+def test_training_batches_binarise_grippers_as_the_reference_dataset(tmp_path):
+    """Float64 strokes just above 50 mm (50.0 in float32): the reference's dataset trains them as open actions
+    (compared as stored) and closed states (cast to float32 first); so do the loader's batches."""
+    import h5py
+
+    path = tmp_path / "grip.hdf5"
+    synthetic.write_synthetic_training_file(path, seed=2, num_demos=3, goal_dim=3, pointcloud=False)
+    strokes = (50.0 + 1e-6, 50.0, 50.0 + 1e-5)  # one per demo; float32(50 + 1e-6) == 50.0
+    with h5py.File(path, "r+") as f:
+        for i, s in enumerate(strokes):
+            for key in (keys.ACTION["left_gripper"], keys.PROP_SOURCE["qpos/left_gripper"]):
+                n = f[f"demo_{i}/{key}"].shape[0]
+                del f[f"demo_{i}/{key}"]
+                f[f"demo_{i}/{key}"] = np.full(n, s, np.float64)
+    cfg = DataConfig(paths=(str(path),), task="wipe_table", cache_dir=str(tmp_path / "c"), val_fraction=0.0,
+                     progress=False)  # fmt: skip
+    loader = TrainLoader(cfg, 4)
+    col = layout.ACTION_SLICES["left_gripper"].start
+    seen = set()
+    for step in range(loader.steps_per_epoch):
+        b, w = loader.batch(step), loader.window_ids(step)
+        for row, e in enumerate(loader.window_episode[w]):
+            s = strokes[int(e)]
+            seen.add(s)
+            want_action = 1.0 if s <= 50 else -1.0  # (demo["action/left_gripper"][:] <= 50)
+            want_state = 1.0 if np.float32(s) <= 50 else -1.0  # (...gripper_position.astype(float32) <= 50)
+            acts = b["actions"][row][b["pad_mask"][row]]
+            assert (acts[:, col] == want_action).all(), (s, acts[:, col])
+            assert (b["obs"]["prop"][row][:, layout.PROP_SLICES["qpos/left_gripper"]] == want_state).all()
+    assert seen == set(strokes)

@@ -139,3 +139,29 @@ def test_finite_input_never_normalises_to_inf_or_nan_and_real_values_are_bit_ide
         jitted = jax.jit(f.normalize)(x)
         plain_jit = jax.jit(lambda v, lo=lo, hi=hi: 2.0 * (v - lo) / (hi - lo) - 1.0)(x)
         assert np.asarray(jitted).tobytes() == np.asarray(plain_jit).tobytes()
+
+
+def test_grippers_binarise_as_the_reference_dataset_on_float64_strokes():
+    """brs-algo ``dataset.py``: ``action/*_gripper <= 50`` on the stored float64, gripper states
+    ``.astype(float32) <= 50``. A stroke just above 50 mm that rounds to 50.0 in float32 is an open action
+    and a closed state."""
+    stats = NormStats.reference(TASK)
+    strokes = np.array([50.0 + 1e-6, np.nextafter(50.0, 51.0), 50.0, 50.0 - 1e-6, 50.0 + 4e-6, 49.0, 51.0])
+    assert np.float32(strokes[0]) == 50.0  # the case: float32 rounding puts it on the threshold
+    t = len(strokes)
+    raw = {k: np.zeros((t, d)) for k, d in layout.ACTION_DIMS.items()}
+    raw["left_gripper"], raw["right_gripper"] = strokes, strokes[::-1].copy()
+    a = stats.normalize_actions(raw)
+    np.testing.assert_array_equal(a[:, 13], np.where(strokes <= 50, 1.0, -1.0))  # the reference, float64
+    np.testing.assert_array_equal(a[:, 20], np.where(strokes[::-1] <= 50, 1.0, -1.0))
+    assert a[0, 13] == -1.0 and a[1, 13] == -1.0  # open, as the reference trains it
+    prop = {k: np.zeros((t, d)) for k, d in layout.PROP_DIMS.items()}
+    prop["qpos/left_gripper"] = strokes
+    p = stats.normalize_prop(prop)
+    np.testing.assert_array_equal(p[:, 13], (strokes.astype(np.float32) <= 50) * 2.0 - 1)  # the reference
+    assert p[0, 13] == 1.0  # closed: the states are cast first
+    # float32 (or jitted) input: the float32 comparison, as before.
+    a32 = jax.jit(stats.normalize_actions)({k: v.astype(np.float32) for k, v in raw.items()})
+    np.testing.assert_array_equal(
+        np.asarray(a32)[:, 13], np.where(strokes.astype(np.float32) <= 50, 1.0, -1.0)
+    )
