@@ -5,13 +5,19 @@ Makes a bundle of a randomly initialised default model (``ModelConfig()``, the r
 ``python -m brs_jax.serve`` on loopback and times synchronous ``PolicyClient.infer`` round trips from one
 client, interleaved request by request with ``brs_jax.policy.Policy.step`` in this process (the same
 validation, batching and compiled programs the server runs, so both see the same machine load), then from
-4 and 8 concurrent clients (threads of this process, each its own session, started together).
+4 and 8 concurrent clients (threads of this process, each its own session, started together), then runs
+the seeded fuzz campaign of ``tests/serve_fuzz.py`` at scale (malformed, out-of-range and valid-but-extreme
+requests, one at a time on one connection; every reply checked: the error names the mutated field, valid
+requests get finite actions).
 
 Prints one JSON line: ``rtt_p50_ms`` / ``rtt_p99_ms`` (client count → ms), ``inproc_p50_ms``, the paired
 median difference at one client, what the server reported (inference and receive→reply medians, mean batch
-size), throughput (concurrent runs), start-up time and the machine.
+size), throughput (concurrent runs), ``fuzz_messages_per_s`` (messages / the sum of their round trips),
+``fuzz_error_replies_per_s`` (the malformed messages alone: the valid ones cost an inference each),
+``fuzz_failures`` (must be 0) and the server's error counters afterwards, start-up time and the machine.
 
-    flock /tmp/brs_cpu.lock .venv/bin/python benchmarks/bench_serve.py [--requests 40] [--clients 4 8]
+    flock /tmp/brs_cpu.lock .venv/bin/python benchmarks/bench_serve.py [--requests 40] [--clients 4 8] \
+        [--fuzz-messages 5000]
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ from pathlib import Path
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/serve_fuzz.py
 
 from brs_jax import layout
 
@@ -110,6 +118,31 @@ def _summary(replies: list, wall: float) -> dict:
     }
 
 
+def _fuzz(url: str, n: int, points: int, task: layout.TaskSpec) -> dict:
+    """The fuzz campaign: ``n`` messages, each checked; the rate counts only the round trips."""
+    from websockets.sync.client import connect
+
+    from brs_jax import protocol
+    from tests.serve_fuzz import check_reply, fuzz_messages
+
+    failures: list[str] = []
+    busy = {"error": [0, 0.0], "valid": [0, 0.0]}  # kind -> [messages, seconds of round trips]
+    with connect(url, compression=None, max_size=None) as ws:
+        for m in fuzz_messages(np.random.default_rng(17), n, max_points=points, task=task):
+            t = time.perf_counter()
+            ws.send(m.data)
+            reply = protocol.unpack(ws.recv(timeout=120))
+            kind = busy["valid" if m.field is None else "error"]
+            kind[0] += 1
+            kind[1] += time.perf_counter() - t
+            problem = check_reply(m, reply)
+            if problem:
+                failures.append(problem)
+    total = sum(s for _, s in busy.values())
+    return {"messages": n, "per_s": n / total, "failures": len(failures), "first_failures": failures[:5],
+            "error_per_s": busy["error"][0] / busy["error"][1], "valid": busy["valid"][0]}  # fmt: skip
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--requests", type=int, default=40, help="timed requests per client (after the warm-up)")
@@ -119,6 +152,9 @@ def main() -> None:
     p.add_argument("--points", type=int, default=layout.NUM_POINTS, help="points per cloud")
     p.add_argument("--batch-buckets", default="1,2,4,8", help="the server's batch buckets")
     p.add_argument("--task", default="put_items_onto_shelves", choices=sorted(layout.REFERENCE_TASKS))
+    p.add_argument(
+        "--fuzz-messages", type=int, default=5000, help="messages of the fuzz campaign (0: skip it)"
+    )
     args = p.parse_args()
 
     import jax
@@ -159,6 +195,22 @@ def main() -> None:
                     paired.append(client.infer(obs[i % 4]))
             runs = {1: _summary(paired, 0.0)}
             runs |= {n: _clients(url, n, args.requests, args.warmup, task, args.points) for n in args.clients}
+            if args.fuzz_messages:
+                fuzz = _fuzz(url, args.fuzz_messages, args.points, task)
+                with PolicyClient(url) as client:
+                    stats = client.metadata()["stats"]
+                out["fuzz_messages"] = fuzz["messages"]
+                out["fuzz_messages_per_s"] = round(fuzz["per_s"], 1)
+                out["fuzz_error_replies_per_s"] = round(fuzz["error_per_s"], 1)  # the malformed ones alone
+                out["fuzz_valid_messages"] = fuzz[
+                    "valid"
+                ]  # answered with (finite) actions: one inference each
+                out["fuzz_failures"] = fuzz["failures"]
+                if fuzz["failures"]:
+                    out["fuzz_first_failures"] = fuzz["first_failures"]
+                out["server_error_counts"] = {
+                    k: stats.get(k, 0) for k in ("errors", "internal_errors", "non_finite")
+                }
         finally:
             proc.terminate()
             proc.wait(60)

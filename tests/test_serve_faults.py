@@ -127,3 +127,32 @@ def test_a_client_hanging_up_drops_its_queued_work(server, rng):
     dropped = after.get("dropped", 0) - before.get("dropped", 0)
     assert ran + dropped == MAX_QUEUE and dropped > 0 and ran < MAX_QUEUE, (ran, dropped)
     assert server.alive()
+
+
+def test_non_finite_actions_are_never_sent_nor_stored(tmp_path, rng):
+    """A bundle whose weights went NaN (a diverged export): every step's result is non-finite. The server
+    answers each with an error and keeps the session at step 0, instead of sending NaN actions."""
+    import jax
+
+    from brs_jax.checkpoint import save_bundle
+    from tests.test_policy import tiny_bundle
+
+    good = tiny_bundle()
+    save_bundle(tmp_path / "nan", good.__class__(jax.tree.map(lambda x: x * np.nan, good.params),
+                                                 good.model_config, good.norm_stats, good.meta))  # fmt: skip
+    url, proc = start_server(
+        tmp_path / "nan", tmp_path / "stderr", "--max-points", "64", "--batch-buckets", "1"
+    )
+    try:
+        with PolicyClient(url, session="poisoned") as client:
+            for call in (client.observe, client.infer, client.infer):
+                with pytest.raises(ServerError) as e:
+                    call(raw_obs(rng))
+                assert e.value.code == "internal" and "non-finite" in str(e.value)
+                assert "the session stays at step 0" in str(e.value)
+            stats = client.metadata()["stats"]
+        assert stats["non_finite"] == 3 and stats.get("infer_requests", 0) == 0
+    finally:
+        proc.terminate()
+        proc.wait(30)
+        proc.stdout.close()
