@@ -13,7 +13,7 @@ from brs_jax.hw import ros_msgs as msgs
 from brs_jax.hw.robot import NEUTRAL, R1Interface
 from brs_jax.hw.ros_backend import RosR1Backend
 from brs_jax.hw.rosbridge import RosbridgeClient, wait_until
-from tests.hw.rosbridge_standin import RosbridgeStandIn, joint_feedback, odometry
+from tests.hw.rosbridge_standin import RosbridgeStandIn, image, joint_feedback, odometry
 
 LIVENESS_S = 10.0  # generous: only for "eventually"; behaviour is asserted exactly
 
@@ -55,8 +55,11 @@ def test_decoders_name_the_missing_field():
     assert msgs.stamp(3.25) == {"secs": 3, "nsecs": 250_000_000}
 
 
-def publish_robot_state(standin: RosbridgeStandIn, seq: int = 1, arm_extra: int = 2) -> None:
-    """What HDAS, the T265 and the fusion node publish (arm messages longer than 6, as on the robot)."""
+def publish_robot_state(
+    standin: RosbridgeStandIn, seq: int = 1, arm_extra: int = 2, odom: bool = True
+) -> None:
+    """What HDAS, the T265 (unless ``odom`` is False) and the fusion node publish (arm messages longer than 6,
+    as on the robot)."""
     t = 1000.0 + seq
     for side in ("left", "right"):
         q = list(NEUTRAL[f"{side}_arm"]) + [0.0] * arm_extra
@@ -67,7 +70,8 @@ def publish_robot_state(standin: RosbridgeStandIn, seq: int = 1, arm_extra: int 
         )
     standin.publish(msgs.TORSO_FEEDBACK, joint_feedback([0, 0, 0, 0], [0] * 4, [0] * 4, t, seq))
     # T265 at the rear, yawed 180°: moving the base forward reads as −x in the sensor frame.
-    standin.publish(msgs.ODOMETRY, odometry([1, 2, 0], [0, 0, 0, 1], [-0.2, 0.1, 0.0], [0, 0, 0.3], t))
+    if odom:
+        standin.publish(msgs.ODOMETRY, odometry([1, 2, 0], [0, 0, 0, 1], [-0.2, 0.1, 0.0], [0, 0, 0.3], t))
     xyz = np.array([[0.5, 0.0, 0.8], [1.0, -0.2, 0.3]], np.float32)
     standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, np.array([[255, 0, 0], [0, 128, 255]]), t))
 
@@ -226,3 +230,134 @@ def test_pointcloud_subscription_is_throttled_to_the_newest_message(rig):
         time.sleep(1 / 30)
     assert 4 <= sent <= 11  # 10 Hz out of ~30 offered (fewer only if this machine is very slow)
     assert wait_until(lambda: backend.state().pointcloud["stamp"] >= 2000.0, LIVENESS_S)
+
+
+def test_images_decode_as_cv_bridge_gives_them_to_the_reference_recorder(rng):
+    """sensor_msgs/Image over rosbridge (base64 ``data``, padded rows) → what ``imgmsg_to_cv2(msg, "rgb8")`` and
+    ``(msg, "32FC1")`` give the reference's recorder; 16UC1 millimetres become metres (0: no depth, NaN)."""
+    rgb = rng.integers(0, 256, (5, 7, 3), np.uint8)
+    alpha = np.full((5, 7, 1), 255, np.uint8)
+    for enc, pixels in (("rgb8", rgb), ("bgr8", rgb[..., ::-1]), ("rgba8", np.concatenate([rgb, alpha], -1)),
+                        ("bgra8", np.concatenate([rgb[..., ::-1], alpha], -1))):  # fmt: skip
+        got = msgs.decode_rgb(image(pixels, enc, 12.25, pad=3), "/cam/rgb")
+        np.testing.assert_array_equal(got["rgb"], rgb, err_msg=enc)
+        assert got["rgb"].dtype == np.uint8 and got["stamp"] == 12.25
+    np.testing.assert_array_equal(
+        msgs.decode_rgb(image(rgb[..., 0], "mono8", 0.0))["rgb"], rgb[..., [0, 0, 0]]
+    )
+    depth = rng.uniform(0.3, 5.0, (5, 7)).astype(np.float32)
+    depth[0, 0], depth[1, 1], depth[2, 2] = np.nan, np.inf, -np.inf  # the ZED's no-measurement values, kept
+    for big in (False, True):
+        got = msgs.decode_depth(image(depth, "32FC1", 3.0, pad=4, big_endian=big), "/cam/depth")["depth"]
+        assert got.dtype == np.float32 and got.dtype.isnative
+        np.testing.assert_array_equal(got, depth)
+    mm = np.array([[0, 1000, 2500]], np.uint16)
+    np.testing.assert_allclose(msgs.decode_depth(image(mm, "16UC1", 0.0))["depth"], [[np.nan, 1.0, 2.5]])
+    with pytest.raises(msgs.MessageError, match=r"/cam/depth: image encoding 'rgb8' .*32FC1"):
+        msgs.decode_depth(image(rgb, "rgb8", 0.0), "/cam/depth")
+    short = image(depth, "32FC1", 0.0)
+    short["data"] = short["data"][:40]
+    with pytest.raises(msgs.MessageError, match="/cam/depth: 32FC1 image of 5 x 7 needs rows of 28 bytes"):
+        msgs.decode_depth(short, "/cam/depth")
+
+
+@pytest.fixture
+def no_odometry_rig():
+    """The real robot's link when the T265 does not publish: joint and gripper states, a fused cloud, no odometry."""
+    standin = RosbridgeStandIn().start()
+    backend = RosR1Backend.connect(standin.url, timeout_s=LIVENESS_S, images=True)
+    assert wait_until(lambda: len(standin.subs) == 7 + 6, LIVENESS_S)
+    publish_robot_state(standin, odom=False)
+    r1 = R1Interface(backend)
+    try:
+        yield standin, backend, r1
+    finally:
+        r1.close()
+        standin.stop()
+
+
+def test_no_odometry_gives_a_state_with_zero_base_velocity_until_the_t265_reports(no_odometry_rig):
+    standin, _backend, r1 = no_odometry_rig
+    r1.start(state_timeout_s=LIVENESS_S)  # raised "no robot state" before: the state waited for odometry
+    s = r1.state()
+    assert s.odom is None and s.base_velocity.tolist() == [0.0, 0.0, 0.0] and s.images == {}
+    assert r1.wait_homed(LIVENESS_S)
+    standin.publish(msgs.ODOMETRY, odometry([1, 2, 0], [0, 0, 0, 1], [-0.2, 0.1, 0.0], [0, 0, 0.3], 5.0))
+    assert wait_until(lambda: r1.state().odom is not None, LIVENESS_S)
+    np.testing.assert_allclose(r1.curr_base_velocity, [0.2, -0.1, 0.3])
+
+
+def test_teleop_records_the_zed_images_without_odometry_in_the_reference_layout(no_odometry_rig, tmp_path):
+    """Teleop of the real R1 (over the stand-in) with save_rgbd and no T265: the three cameras' rgb/depth topics
+    are subscribed (throttled, queue 1), decoded, and recorded where merge_data_files.py reads them
+    (``obs/rgb/{cam}/img`` uint8 (T, H, W, 3), ``obs/depth/{cam}/depth`` float32 (T, H, W)), with their own
+    stamps; base velocity zero; an episode recorded before the cameras sent anything is refused, said once."""
+    import h5py
+
+    from brs_jax.data import keys
+    from brs_jax.hw.joycon import JoyConDevice
+    from brs_jax.hw.recorder import Recorder
+    from brs_jax.hw.teleop import JoyLoJoyCons, Teleop
+    from tests.hw.hid_reports import FakeJoyConHID
+    from tests.test_hw_teleop import STICKS, Operator, wait_for_reports
+
+    standin, backend, r1 = no_odometry_rig
+    for cam in msgs.ZED_CAMERAS:
+        for topic in (msgs.ZED_RGB[cam], msgs.ZED_DEPTH[cam]):
+            op = standin.subscribe_ops[topic]
+            assert (op["type"], op["throttle_rate"], op["queue_length"]) == (msgs.IMAGE, 100, 1)
+    hids = {s: FakeJoyConHID() for s in ("left", "right")}
+    station = JoyLoJoyCons(None, {s: JoyConDevice(s, hids[s]).open() for s in hids}, STICKS, stale_s=5.0)
+    rec = Recorder(str(tmp_path), save_rgbd=True)
+    r1.start(state_timeout_s=LIVENESS_S, thread=False)
+    r1.tick()
+    teleop = Teleop(r1, station, rec)
+    teleop.begin()
+    op = Operator(None, hids)
+    clock = [0.0]
+    teleop._clock = lambda: clock[0]
+
+    def episode(samples: int) -> None:
+        for buttons, steps in ((["a"], 10 * samples), ([], 1), (["a"], 1), ([], 1), (["y"], 1), ([], 1)):
+            op.joycons(right_buttons=buttons)  # A starts, (release), A stops, (release), Y saves
+            wait_for_reports(station, op.t)
+            for _ in range(steps):
+                teleop.step()
+                r1.tick()
+                clock[0] += 0.01
+        rec.wait(30)
+
+    episode(2)  # the cameras have not sent anything yet
+    assert rec.saved == [] and "has no rgb/depth of the 'head' camera" in rec.errors[0]
+    assert sum("no rgb/depth images of the head, left_wrist, right_wrist" in m for m in teleop.warnings) == 1
+    rng = np.random.default_rng(3)
+    sent = {}
+    for k, cam in enumerate(msgs.ZED_CAMERAS):
+        rgb = rng.integers(0, 256, (6, 8, 3), np.uint8)
+        depth = rng.uniform(0.3, 3.0, (6, 8)).astype(np.float32)
+        depth[0, :2] = np.nan
+        bgra = np.concatenate([rgb[..., ::-1], np.full((6, 8, 1), 255, np.uint8)], -1)  # the ZED's encoding
+        assert standin.publish(msgs.ZED_RGB[cam], image(bgra, "bgra8", 50.0 + k, pad=8)) == 1
+        assert standin.publish(msgs.ZED_DEPTH[cam], image(depth, "32FC1", 60.0 + k)) == 1
+        sent[cam] = rgb, depth
+    assert wait_until(lambda: len(backend.state().images) == 3, LIVENESS_S)
+    episode(3)
+    station.close()
+    assert len(rec.saved) == 1, rec.errors
+    assert sum("no odometry" in m for m in teleop.warnings) == 1
+    with h5py.File(rec.saved[0]) as f:
+        t = f.attrs["horizon"]
+        assert t >= 3
+        np.testing.assert_array_equal(f[keys.ODOM_BASE_VELOCITY][()], 0.0)
+        for k, cam in enumerate(msgs.ZED_CAMERAS):
+            img, dep = f[f"obs/rgb/{cam}/img"], f[f"obs/depth/{cam}/depth"]
+            assert (img.dtype, img.shape, dep.dtype, dep.shape) == (
+                np.uint8,
+                (t, 6, 8, 3),
+                np.float32,
+                (t, 6, 8),
+            )
+            np.testing.assert_array_equal(img[()], np.broadcast_to(sent[cam][0], (t, 6, 8, 3)))
+            np.testing.assert_array_equal(dep[()], np.broadcast_to(sent[cam][1], (t, 6, 8)))
+            np.testing.assert_array_equal(f[f"obs/rgb/{cam}/stamp"][()], 50.0 + k)
+            np.testing.assert_array_equal(f[f"obs/depth/{cam}/stamp"][()], 60.0 + k)

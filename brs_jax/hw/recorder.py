@@ -68,7 +68,10 @@ def _images(samples: Sequence[Sample]) -> dict[str, np.ndarray]:
         ep[keys.depth_image(cam)] = np.stack([np.asarray(f["depth"], np.float32) for f in frames])
         stamps = np.asarray([float(f.get("stamp", 0.0)) for f in frames], np.float64)
         ep[keys.image_stamp("rgb", cam)] = stamps
-        ep[keys.image_stamp("depth", cam)] = stamps.copy()
+        # The real R1's depth comes on its own topic with its own stamp; a rendered pair shares one.
+        ep[keys.image_stamp("depth", cam)] = np.asarray(
+            [float(f.get("depth_stamp", f.get("stamp", 0.0))) for f in frames], np.float64
+        )
         if ep[keys.rgb_image(cam)].ndim != 4 or ep[keys.rgb_image(cam)].shape[-1] != 3:
             raise ValueError(f"{cam} rgb images must be (H, W, 3), got {ep[keys.rgb_image(cam)].shape[1:]}")
         if ep[keys.depth_image(cam)].shape[:3] != ep[keys.rgb_image(cam)].shape[:3]:

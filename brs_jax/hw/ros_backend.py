@@ -6,8 +6,19 @@ interface's 100 Hz. Feedback (HDAS joint states, grippers, T265 odometry, option
 updates the state the getters read. The cloud comes from ``/r1_jetson/fused_pcd`` (the reference's Jetson node
 or ``python -m brs_jax.hw.pcd_fusion``), throttled by rosbridge to ``pointcloud_throttle_ms`` (a 4096-point
 cloud is ~87 KB of base64 JSON; the recorder and the policy read 10 Hz), or from a callable such as
-``FusionNode.latest`` in the same process. The T265 publishes at 200 Hz; ``odom_throttle_ms`` thins it. The link state is :attr:`connected`; :class:`R1Interface` stops the base
-when it drops, and the client reconnects and re-advertises by itself.
+``FusionNode.latest`` in the same process. The T265 publishes at 200 Hz; ``odom_throttle_ms`` thins it. The
+link state is :attr:`connected`; :class:`R1Interface` stops the base when it drops, and the client reconnects
+and re-advertises by itself.
+
+The state is there once the arms, the torso and the grippers have reported; odometry is not waited for (the
+reference does not): until the T265 reports, ``RobotState.odom`` is None and the base velocity zero.
+
+With ``images=True`` (recordings with ``save_rgbd``) the three ZED cameras' rgb and depth images are subscribed
+as the reference's recorder reads them (``ros_msgs.ZED_RGB`` / ``ZED_DEPTH``), throttled to
+``image_throttle_ms`` with queue length 1, decoded on arrival (``ros_msgs.decode_rgb`` / ``decode_depth``) and
+handed out as ``RobotState.images`` ({camera: {"rgb", "depth", "stamp", "depth_stamp"}}, the cameras that have
+sent both). Each image is raw pixels in base64 JSON: a 640 × 360 camera is ~1.2 MB per image, so six of them at
+10 Hz are ~74 MB/s on the link; record at a low ZED resolution (docs/hardware.md).
 
 The arm feedback keeps the full message arrays (the original sliced ``[data.velocity][:6]``, a list of one,
 ``hardware_spec.md`` §11.4); the interface cuts positions to 6/4 where it needs to.
@@ -38,6 +49,8 @@ class RosR1Backend:
         pointcloud: bool | Callable[[], Mapping[str, Any] | None] = True,
         pointcloud_throttle_ms: int = 100,
         odom_throttle_ms: int = 10,
+        images: bool = False,
+        image_throttle_ms: int = 100,
         clock: Any = time.time,
     ) -> None:
         self.client = client
@@ -48,6 +61,9 @@ class RosR1Backend:
         self._grippers: dict[str, GripperState] = {}
         self._odom: OdomState | None = None
         self._pcd: dict[str, Any] | None = None
+        self._rgb: dict[str, dict[str, Any]] = {}
+        self._depth: dict[str, dict[str, Any]] = {}
+        self._images = images
         self._seq = 0
         for side in ARM_SIDES:
             client.advertise(msgs.ARM_TARGET[side], msgs.JOINT_STATE, queue_size=10)
@@ -62,6 +78,11 @@ class RosR1Backend:
         if pointcloud is True:
             client.subscribe(msgs.FUSED_POINTCLOUD, msgs.POINTCLOUD2, self._on_pcd,
                              throttle_ms=pointcloud_throttle_ms, queue_length=1)  # fmt: skip
+        for cam in msgs.ZED_CAMERAS if images else ():
+            for topic, store, decode in ((msgs.ZED_RGB[cam], self._rgb, msgs.decode_rgb),
+                                         (msgs.ZED_DEPTH[cam], self._depth, msgs.decode_depth)):  # fmt: skip
+                client.subscribe(topic, msgs.IMAGE, self._on_image(cam, topic, store, decode),
+                                 throttle_ms=image_throttle_ms, queue_length=1)  # fmt: skip
 
     @classmethod
     def connect(cls, url: str, *, timeout_s: float = 5.0, **kwargs: Any) -> RosR1Backend:
@@ -111,6 +132,16 @@ class RosR1Backend:
         with self._lock:
             self._pcd = d
 
+    def _on_image(
+        self, cam: str, topic: str, store: dict[str, dict[str, Any]], decode: Callable[..., dict[str, Any]]
+    ) -> Callback:
+        def cb(m: Mapping[str, Any]) -> None:
+            image = decode(m, topic)  # a malformed image is rejected here; the last good one stays
+            with self._lock:
+                store[cam] = image
+
+        return cb
+
     # --- Backend -------------------------------------------------------------------------------------
     def send(self, command: Command) -> None:
         t = self._clock()
@@ -124,16 +155,24 @@ class RosR1Backend:
             c.publish(msgs.GRIPPER_TARGET[side], msgs.float32(command.gripper_strokes[side]))
 
     def state(self) -> RobotState | None:
+        """None until the arms, the torso and both grippers have reported (odometry is optional)."""
         with self._lock:
-            if len(self._joints) < 3 or len(self._grippers) < 2 or self._odom is None:
+            if len(self._joints) < 3 or len(self._grippers) < 2:
                 return None
             odom = self._odom
-            base_velocity = odom_to_base_velocity(odom.linear_velocity, odom.angular_velocity)
+            base_velocity = np.zeros(3, np.float32)
+            if odom is not None:
+                base_velocity = odom_to_base_velocity(odom.linear_velocity, odom.angular_velocity)
             pcd = self._pcd
+            images = None
+            if self._images:
+                images = {cam: {"rgb": self._rgb[cam]["rgb"], "depth": self._depth[cam]["depth"],
+                                "stamp": self._rgb[cam]["stamp"], "depth_stamp": self._depth[cam]["stamp"]}
+                          for cam in msgs.ZED_CAMERAS if cam in self._rgb and cam in self._depth}  # fmt: skip
+            joints, grippers = dict(self._joints), dict(self._grippers)
         if self._pcd_source is not None:
             pcd = self._pcd_source()
-        return RobotState(dict(self._joints), dict(self._grippers), odom, np.asarray(base_velocity), pcd,
-                          self._clock())  # fmt: skip
+        return RobotState(joints, grippers, odom, np.asarray(base_velocity), pcd, self._clock(), None, images)
 
     @property
     def connected(self) -> bool:

@@ -35,12 +35,18 @@ ZED_POINTCLOUD = {
     cam: f"/zed_multi_cams/zed2_{cam}/zed_nodelet_{cam}/point_cloud/cloud_registered" for cam in ZED_CAMERAS
 }
 ZED_FRAME = {cam: f"zed2_{cam}_left_camera_frame" for cam in ZED_CAMERAS}
+# The images the reference's recorder stores with save_rgbd (brs-ctrl data_recorder.py's rgb/depth topics).
+ZED_RGB = {cam: f"/zed_multi_cams/zed2_{cam}/zed_nodelet_{cam}/rgb/image_rect_color" for cam in ZED_CAMERAS}
+ZED_DEPTH = {
+    cam: f"/zed_multi_cams/zed2_{cam}/zed_nodelet_{cam}/depth/depth_registered" for cam in ZED_CAMERAS
+}
 
 JOINT_STATE = "sensor_msgs/JointState"
 TWIST = "geometry_msgs/Twist"
 FLOAT32 = "std_msgs/Float32"
 ODOMETRY_TYPE = "nav_msgs/Odometry"
 POINTCLOUD2 = "sensor_msgs/PointCloud2"
+IMAGE = "sensor_msgs/Image"
 
 
 class MessageError(ValueError):
@@ -260,3 +266,53 @@ def decode_pointcloud2(msg: Mapping[str, Any]) -> dict[str, Any]:
     xyz, rgb = view.points()
     keep = np.isfinite(xyz).all(axis=-1)
     return {"xyz": xyz[keep], "rgb": rgb[keep], "stamp": view.stamp}
+
+
+# sensor_msgs/Image encodings → (channels, dtype): what the ZED driver publishes (bgra8 colour, 32FC1 depth in
+# metres; 16UC1 millimetres in its openni mode) and the common others.
+_IMAGE_ENCODINGS = {"rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"),
+                    "mono8": (1, "u1"), "32FC1": (1, "f4"), "16UC1": (1, "u2"), "mono16": (1, "u2")}  # fmt: skip
+RGB_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
+DEPTH_ENCODINGS = ("32FC1", "16UC1", "mono16")
+
+
+def _image_array(msg: Mapping[str, Any], what: str, allowed: Sequence[str]) -> tuple[np.ndarray, str]:
+    """The pixels of a sensor_msgs/Image as (H, W, C) in the encoding's dtype (native byte order), rows read
+    with the message's ``step`` (a row may be padded), and the encoding."""
+    enc = str(_field(msg, "encoding", what))
+    if enc not in allowed:
+        raise MessageError(
+            f"{what}: image encoding {enc!r} is not supported here; expected one of {list(allowed)}"
+        )
+    channels, kind = _IMAGE_ENCODINGS[enc]
+    h, w, step = (int(_field(msg, k, what)) for k in ("height", "width", "step"))
+    dtype = np.dtype(kind).newbyteorder(">" if msg.get("is_bigendian") else "<")
+    row = w * channels * dtype.itemsize
+    raw = _bytes(_field(msg, "data", what))
+    if step < row or len(raw) < step * (h - 1) + row:
+        raise MessageError(
+            f"{what}: {enc} image of {h} x {w} needs rows of {row} bytes (step {step}) and "
+            f"{step * (h - 1) + row if h else 0} bytes of data; got {len(raw)}"
+        )
+    rows = np.lib.stride_tricks.as_strided(np.frombuffer(raw, np.uint8), (h, row), (step, 1))
+    img = np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels)
+    return img.astype(dtype.newbyteorder("="), copy=False), enc
+
+
+def decode_rgb(msg: Mapping[str, Any], what: str = "Image") -> dict[str, Any]:
+    """A colour sensor_msgs/Image → {"rgb": (H, W, 3) uint8 in R, G, B order (``cv_bridge.imgmsg_to_cv2(msg,
+    "rgb8")``, as the reference's recorder), "stamp"}."""
+    img, enc = _image_array(msg, what, RGB_ENCODINGS)
+    order = {"rgb8": [0, 1, 2], "rgba8": [0, 1, 2], "bgr8": [2, 1, 0], "bgra8": [2, 1, 0], "mono8": [0, 0, 0]}
+    return {"rgb": np.ascontiguousarray(img[..., order[enc]]), "stamp": stamp_seconds(msg.get("header", {}))}
+
+
+def decode_depth(msg: Mapping[str, Any], what: str = "Image") -> dict[str, Any]:
+    """A depth sensor_msgs/Image → {"depth": (H, W) float32 metres, "stamp"}. 32FC1 as sent (the ZED's NaN and
+    ±inf where it measured nothing stay: ``cv_bridge.imgmsg_to_cv2(msg, "32FC1")``, as the reference's
+    recorder); 16UC1/mono16 are millimetres (REP 118), converted to metres with 0 (no measurement) → NaN."""
+    img, enc = _image_array(msg, what, DEPTH_ENCODINGS)
+    depth = img[..., 0]
+    if enc != "32FC1":
+        depth = np.where(depth == 0, np.nan, depth * 1e-3)
+    return {"depth": depth.astype(np.float32), "stamp": stamp_seconds(msg.get("header", {}))}

@@ -34,11 +34,12 @@ from typing import Protocol
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.data import keys
 from brs_jax.hw.joycon import AXES, JoyConDevice, StickCalibration, StickFilter, calibrate_axis
 from brs_jax.hw.joycon_mapping import JoyConInput, MappingConfig, WholeBodyMapping
 from brs_jax.hw.joylo import BilateralLoop, JoyLoArms, JoyLoFault, JoyLoReading
 from brs_jax.hw.looping import RateLoop
-from brs_jax.hw.recorder import Recorder
+from brs_jax.hw.recorder import RECORDING, Recorder
 from brs_jax.hw.robot import ARM_SIDES, R1Interface, RobotState, SafetyConfig
 
 ENGAGING, TRACKING, FAULT, ESTOP = "engaging", "tracking", "fault", "estop"
@@ -236,6 +237,18 @@ class Teleop:
                 "no velocities: the bilateral damping term uses velocities differentiated from positions"
             )
 
+    def _check_images(self, state: RobotState) -> None:
+        """Said once: an episode being recorded with save_rgbd lacks a camera, so it will not save."""
+        rec = self.recorder
+        if rec is None or not rec.save_rgbd or rec.status != RECORDING:
+            return
+        missing = [c for c in keys.CAMERAS if c not in (state.images or {})]
+        if missing:
+            self.warn_once(
+                f"recording with save_rgbd, but the robot gives no rgb/depth images of the {', '.join(missing)} "
+                "camera(s): this episode cannot be saved (are the ZED image topics published? docs/hardware.md)"
+            )
+
     def begin(self) -> None:
         """Start from the robot's measured pose (call after the robot has homed)."""
         self._check_state(self.robot.state())
@@ -294,7 +307,9 @@ class Teleop:
                 period = 1.0 / self.cfg.record_hz
                 self._next_sample = max(self._next_sample + period, now - now % period)
                 if self.mode == TRACKING:
-                    self.recorder.sample(self.robot.state(), action)
+                    sample = self.robot.state()
+                    self._check_images(sample)
+                    self.recorder.sample(sample, action)
 
     def _aligned(self, inp: OperatorInput, arms_robot: Mapping[str, np.ndarray]) -> bool:
         if inp.arms is None:
@@ -456,12 +471,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--save-rgbd",
         action="store_true",
         help="also record the three cameras' rgb and depth (obs/rgb/*, obs/depth/*, as the reference's "
-        "save_rgbd; the simulated R1 renders them); --robot sim only for now",
+        "save_rgbd): the simulated R1 renders them, the real one's are the ZED image topics (subscribed, "
+        "throttled to 10 Hz)",
     )
     p.add_argument(
         "--rgbd-size",
         default="320x180",
-        help="WIDTHxHEIGHT of the simulated cameras' images for --save-rgbd",
+        help="WIDTHxHEIGHT of the simulated cameras' images for --save-rgbd (the real R1 records the ZED "
+        "driver's resolution)",
     )
     p.add_argument(
         "--home-speed",
@@ -528,7 +545,6 @@ def _open_joylo(args: argparse.Namespace, *, calibrated: bool = True) -> JoyLoAr
 def _make_robot(args: argparse.Namespace) -> tuple[R1Interface, dict]:
     safety = SafetyConfig(home_speed=args.home_speed)
     if args.robot == "sim":
-        from brs_jax.data import keys
         from brs_jax.data.taskspec import task_spec_to_json
         from brs_jax.hw.sim_backend import SimR1Backend
 
@@ -538,7 +554,7 @@ def _make_robot(args: argparse.Namespace) -> tuple[R1Interface, dict]:
         return R1Interface(backend, safety), {keys.ATTR_TASK_SPEC: task_spec_to_json(backend.task_spec)}
     from brs_jax.hw.ros_backend import RosR1Backend
 
-    return R1Interface(RosR1Backend.connect(args.rosbridge), safety), {}
+    return R1Interface(RosR1Backend.connect(args.rosbridge, images=args.save_rgbd), safety), {}
 
 
 def _make_device(args: argparse.Namespace) -> OperatorDevice:
@@ -577,9 +593,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.robot == "real" and args.input != "joylo":
         print("the keyboard/gamepad fallback drives the simulated R1 only (--robot sim)", file=sys.stderr)
-        return 2
-    if args.robot == "real" and args.save_rgbd:
-        print("--save-rgbd: the real R1's backend does not subscribe to the ZED images yet", file=sys.stderr)
         return 2
     if args.save_rgbd and not re.fullmatch(r"\d+x\d+", args.rgbd_size.lower()):
         print(f"--rgbd-size must be WIDTHxHEIGHT, e.g. 320x180, got {args.rgbd_size!r}", file=sys.stderr)

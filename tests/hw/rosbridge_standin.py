@@ -11,6 +11,7 @@ text frames' bytes per topic.
 
 from __future__ import annotations
 
+import base64
 import collections
 import contextlib
 import json
@@ -20,6 +21,7 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
@@ -202,3 +204,16 @@ def odometry(position: Any, quat_xyzw: Any, lin: Any, ang: Any, t: float) -> dic
                  "covariance": [0.0] * 36},
         "twist": {"twist": {"linear": xyz(lin), "angular": xyz(ang)}, "covariance": [0.0] * 36},
     }  # fmt: skip
+
+
+def image(pixels: Any, encoding: str, t: float, *, pad: int = 0, big_endian: bool = False) -> dict[str, Any]:
+    """A sensor_msgs/Image as rosbridge relays the ZED driver's: ``data`` base64, each row padded by ``pad``
+    bytes (``step`` > width · bytes per pixel, as drivers may align rows)."""
+    a = np.asarray(pixels)
+    a = a.astype(a.dtype.newbyteorder(">" if big_endian else "<"))
+    h, w = a.shape[:2]
+    rows = np.ascontiguousarray(a).view(np.uint8).reshape(h, -1)
+    data = np.concatenate([rows, np.zeros((h, pad), np.uint8)], axis=1)
+    return {"header": msgs.header(t, frame_id="zed2_left_camera_optical_frame"), "height": h, "width": w,
+            "encoding": encoding, "is_bigendian": int(big_endian), "step": data.shape[1],
+            "data": base64.b64encode(data.tobytes()).decode("ascii")}  # fmt: skip
