@@ -36,7 +36,7 @@ import numpy as np
 
 from brs_jax import layout
 from brs_jax.hw import dynamixel as dxl
-from brs_jax.hw.looping import PeriodicThread
+from brs_jax.hw.looping import PeriodicThread, ThreadOwner
 
 TICKS_PER_RAD = 2048.0 / math.pi
 VEL_UNIT_RAD_S = dxl.VELOCITY_UNIT_RPM * 2.0 * math.pi / 60.0  # 0.02398 rad/s per Present Velocity unit
@@ -376,7 +376,7 @@ class JoyLoArms:
             ) from e
 
 
-class BilateralLoop:
+class BilateralLoop(ThreadOwner):
     """JoyLo's bus on its own thread: each iteration is one sync read and, in bilateral mode, one sync write
     of the law's currents toward the newest robot arm state given to :meth:`set_robot` (nothing is written
     until the first one). The teleop loop reads :meth:`latest`. A bus fault ends the thread with zero
@@ -431,12 +431,7 @@ class BilateralLoop:
             assert self._reading is not None  # start() waited for it
             return self._reading
 
-    @property
-    def achieved_hz(self) -> float:
-        return 0.0 if self._thread is None else self._thread.achieved_hz
-
     def stop(self) -> None:
-        if self._thread is not None:
-            self._thread.stop()
+        super().stop()
         with self._lock:
             self._robot = None

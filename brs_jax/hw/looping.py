@@ -109,3 +109,22 @@ class PeriodicThread:
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout)
+
+
+class ThreadOwner:
+    """For a class whose work runs on a :class:`PeriodicThread` kept in ``self._thread`` (None before it
+    starts): its rate, its error and stopping it."""
+
+    _thread: PeriodicThread | None = None
+
+    @property
+    def achieved_hz(self) -> float:
+        return 0.0 if self._thread is None else self._thread.achieved_hz
+
+    @property
+    def error(self) -> BaseException | None:
+        return None if self._thread is None else self._thread.error
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._thread.stop()

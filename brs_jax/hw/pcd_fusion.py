@@ -45,7 +45,7 @@ import numpy as np
 
 from brs_jax import layout, pointnet, r1_kinematics
 from brs_jax.hw import ros_msgs as msgs
-from brs_jax.hw.looping import PeriodicThread
+from brs_jax.hw.looping import PeriodicThread, ThreadOwner
 from brs_jax.hw.rosbridge import RosbridgeClient
 
 log = logging.getLogger(__name__)
@@ -271,7 +271,7 @@ def check_policy_crop(
 
 
 # --- the ROS link --------------------------------------------------------------------------------------------
-class FusionNode:
+class FusionNode(ThreadOwner):
     """The fusion on a rosbridge link: subscribes to the three ZED clouds and the HDAS arm/torso feedback,
     publishes on ``/r1_jetson/fused_pcd`` (``publish=False``: in-process only, see :meth:`latest`).
 
@@ -377,18 +377,6 @@ class FusionNode:
         """Run :meth:`step` at ``cfg.hz`` on a thread (its error, if any, in ``self.error``)."""
         self._thread = PeriodicThread("pcd-fusion", self.cfg.hz, self.step).start()
         return self
-
-    @property
-    def error(self) -> BaseException | None:
-        return None if self._thread is None else self._thread.error
-
-    @property
-    def achieved_hz(self) -> float:
-        return 0.0 if self._thread is None else self._thread.achieved_hz
-
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._thread.stop()
 
 
 # --- command line --------------------------------------------------------------------------------------------
