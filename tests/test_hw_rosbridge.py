@@ -3,6 +3,7 @@ loopback websocket: topics, types, rates, state getters, and a dropped connectio
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -76,18 +77,32 @@ def publish_robot_state(
     standin.publish(msgs.FUSED_POINTCLOUD, msgs.pointcloud2(xyz, np.array([[255, 0, 0], [0, 128, 255]]), t))
 
 
-@pytest.fixture
-def rig():
+@contextlib.contextmanager
+def robot_link(*, images: bool = False, odom: bool = True):
+    """The stand-in, a connected backend (7 state subscriptions, + 6 ZED image topics with ``images``) and
+    the interface over it, with the robot's first state published and received."""
     standin = RosbridgeStandIn().start()
-    backend = RosR1Backend.connect(standin.url, timeout_s=LIVENESS_S)
-    assert wait_until(lambda: len(standin.subs) == 7, LIVENESS_S)
-    publish_robot_state(standin)
+    backend = RosR1Backend.connect(standin.url, timeout_s=LIVENESS_S, images=images)
+    assert wait_until(lambda: len(standin.subs) == 7 + 6 * images, LIVENESS_S)
+    publish_robot_state(standin, odom=odom)
+
+    def arrived() -> bool:  # the state no longer waits for odometry: wait for all that was published
+        s = backend.state()
+        return s is not None and (s.odom is not None or not odom) and s.pointcloud is not None
+
+    assert wait_until(arrived, LIVENESS_S)
     r1 = R1Interface(backend)
     try:
         yield standin, backend, r1
     finally:
         r1.close()
         standin.stop()
+
+
+@pytest.fixture
+def rig():
+    with robot_link() as link:
+        yield link
 
 
 def test_commands_arrive_on_the_spec_topics_with_their_types_and_rate(rig):
@@ -263,17 +278,10 @@ def test_images_decode_as_cv_bridge_gives_them_to_the_reference_recorder(rng):
 
 @pytest.fixture
 def no_odometry_rig():
-    """The real robot's link when the T265 does not publish: joint and gripper states, a fused cloud, no odometry."""
-    standin = RosbridgeStandIn().start()
-    backend = RosR1Backend.connect(standin.url, timeout_s=LIVENESS_S, images=True)
-    assert wait_until(lambda: len(standin.subs) == 7 + 6, LIVENESS_S)
-    publish_robot_state(standin, odom=False)
-    r1 = R1Interface(backend)
-    try:
-        yield standin, backend, r1
-    finally:
-        r1.close()
-        standin.stop()
+    """The real robot's link when the T265 does not publish: joint and gripper states, a fused cloud, no odometry;
+    the ZED images subscribed."""
+    with robot_link(images=True, odom=False) as link:
+        yield link
 
 
 def test_no_odometry_gives_a_state_with_zero_base_velocity_until_the_t265_reports(no_odometry_rig):
