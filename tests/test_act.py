@@ -4,24 +4,25 @@ batch, padding, dropout and determinism, temporal ensembling against ACT's own l
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brs_jax import layout, networks
-from brs_jax.models import act, heads, resnet
-from tests.fixtures.small_image_models import SMALL_ACT, act_act, act_loss, act_loss_with_noise, act_predict
-from tests.test_rgb_dp import train_steps
+from brs_jax import layout
+from brs_jax.models import act, resnet
+from tests.fixtures.small_image_models import (
+    SMALL_ACT,
+    act_act,
+    act_loss,
+    act_loss_with_noise,
+    act_predict,
+    count_specs,
+    train_steps,
+)
 
 CFG = SMALL_ACT
-
-
-def _count_specs(specs) -> int:
-    shapes = networks.param_shapes(specs)
-    return sum(math.prod(s) for s in jax.tree.leaves(shapes, is_leaf=lambda x: isinstance(x, tuple)))
 
 
 @pytest.fixture(scope="module")
@@ -36,15 +37,15 @@ def batch():
 
 def test_parameter_counts():
     specs = act.param_specs(act.ACTConfig())
-    assert _count_specs(specs) == 83_946_517  # Zhao et al. report ~80 M
-    assert _count_specs(specs["backbone"]) == resnet.RESNET18_TRUNK_PARAMS  # one ResNet-18 for all cameras
+    assert count_specs(specs) == 83_946_517  # Zhao et al. report ~80 M
+    assert count_specs(specs["backbone"]) == resnet.RESNET18_TRUNK_PARAMS  # one ResNet-18 for all cameras
     e, f = 512, 3200
     enc_layer = (e * 3 * e + 3 * e) + (e * e + e) + (e * f + f) + (f * e + e) + 2 * 2 * e
     dec_layer = 2 * ((e * 3 * e + 3 * e) + (e * e + e)) + (e * f + f) + (f * e + e) + 3 * 2 * e
-    assert _count_specs(specs["encoder"]) == _count_specs(specs["cvae"]["encoder"]) == 4 * enc_layer
-    assert _count_specs(specs["decoder"]) == 7 * dec_layer + 2 * e
-    assert _count_specs(specs["query_embed"]) == 100 * e  # chunk size 100
-    assert _count_specs(act.param_specs(CFG)) == 90_477  # the CPU-sized test model
+    assert count_specs(specs["encoder"]) == count_specs(specs["cvae"]["encoder"]) == 4 * enc_layer
+    assert count_specs(specs["decoder"]) == 7 * dec_layer + 2 * e
+    assert count_specs(specs["query_embed"]) == 100 * e  # chunk size 100
+    assert count_specs(act.param_specs(CFG)) == 90_477  # the CPU-sized test model
 
 
 def test_shapes(params, batch):
@@ -146,5 +147,5 @@ def test_temporal_ensembling_matches_act():
 
 def test_a_few_adamw_steps_lower_the_loss(params, batch):
     # measured 20.5 → 1.04 (L1 + 10·KL at one fixed latent draw, without dropout; lr 0 leaves it at 20.5)
-    _, before, after = train_steps(heads.policy_head(CFG), CFG, params, batch, steps=30, lr=3e-3)
+    _, before, after = train_steps(CFG, params, batch, steps=30, lr=3e-3)
     assert after < 0.5 * before, (before, after)

@@ -4,7 +4,6 @@ torchvision state_dict converter and its errors, input handling, determinism."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import jax
@@ -16,7 +15,7 @@ from brs_jax import networks
 from brs_jax.convert import ConvertError
 from brs_jax.models import resnet
 from tests.fixtures.make_torch_resnet_reference import synthetic_state_dict
-from tests.fixtures.small_image_models import TINY_RESNET
+from tests.fixtures.small_image_models import TINY_RESNET, count_specs
 
 FIXTURE = Path(__file__).parent / "fixtures" / "torch_resnet18_reference.npz"
 R18 = resnet.ResNetConfig()
@@ -33,8 +32,7 @@ def reference() -> dict:
 
 
 def _count(cfg: resnet.ResNetConfig) -> int:
-    return sum(math.prod(s) for s in jax.tree.leaves(networks.param_shapes(resnet.param_specs(cfg)),
-                                                    is_leaf=lambda x: isinstance(x, tuple)))  # fmt: skip
+    return count_specs(resnet.param_specs(cfg))
 
 
 def test_parameter_counts_match_torchvision(reference):

@@ -4,12 +4,10 @@ the shared DDIM sampler (determinism, prepared constants), a falling loss, the p
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from brs_jax import diffusion, layout, networks
@@ -17,17 +15,14 @@ from brs_jax.models import act, heads, resnet, rgb_dp
 from tests.fixtures.small_image_models import (
     SMALL_ACT,
     SMALL_RGB_DP,
+    count_specs,
     rgb_dp_loss,
     rgb_dp_loss_with_noise,
     rgb_dp_sample,
+    train_steps,
 )
 
 CFG = SMALL_RGB_DP
-
-
-def _count_specs(specs) -> int:
-    shapes = networks.param_shapes(specs)
-    return sum(math.prod(s) for s in jax.tree.leaves(shapes, is_leaf=lambda x: isinstance(x, tuple)))
 
 
 @pytest.fixture(scope="module")
@@ -43,16 +38,16 @@ def batch():
 def test_parameter_counts():
     paper = rgb_dp.RGBDPConfig()
     specs = rgb_dp.param_specs(paper)
-    assert _count_specs(specs) == 38_314_837
+    assert count_specs(specs) == 38_314_837
     # per camera ResNet-18 (11,176,512) + the 512-d output layer; three cameras
-    assert _count_specs(specs["encoders"]) == 3 * (resnet.RESNET18_TRUNK_PARAMS + 512 * 512 + 512)
-    assert _count_specs(specs["prop_mlp"]) == 21 * 256 + 256 + 2 * (256 * 256 + 256)
+    assert count_specs(specs["encoders"]) == 3 * (resnet.RESNET18_TRUNK_PARAMS + 512 * 512 + 512)
+    assert count_specs(specs["prop_mlp"]) == 21 * 256 + 256 + 2 * (256 * 256 + 256)
     fused = 2 * (256 + 3 * 512)  # T_o = 2 steps of [prop 256, 3 × 512]
-    assert _count_specs(specs["fusion_mlp"]) == fused * 512 + 512 + 512 * 512 + 512 + 512 * 256 + 256
+    assert count_specs(specs["fusion_mlp"]) == fused * 512 + 512 + 512 * 512 + 512 + 512 * 256 + 256
     # the flat UNet is brs-jax's DP3 head (global condition 256), not a copy
     dp3 = networks.ModelConfig(action_decoding="flat", obs_fusion="concat_mlp", use_color=False)
-    assert _count_specs(specs["heads"]) == _count_specs(networks.param_specs(dp3)["heads"]) == 1_630_613
-    assert _count_specs(rgb_dp.param_specs(CFG)) == 90_661  # the CPU-sized test model
+    assert count_specs(specs["heads"]) == count_specs(networks.param_specs(dp3)["heads"]) == 1_630_613
+    assert count_specs(rgb_dp.param_specs(CFG)) == 90_661  # the CPU-sized test model
 
 
 def test_shapes_and_what_the_loss_reads(params, batch):
@@ -100,31 +95,9 @@ def test_init_and_loss_are_deterministic(params, batch):
     assert rgb_dp_loss(CFG, params, batch, jax.random.key(6))[0] != v1
 
 
-def train_steps(head: heads.PolicyHead, cfg, params, batch, steps: int, lr: float):
-    """``steps`` AdamW steps on one batch in one compiled scan; returns (params, the loss at a fixed key
-    before and after)."""
-    opt = optax.adamw(lr, weight_decay=1e-4, mask=head.weight_decay_mask(params))
-
-    def loss_at(p, key):
-        return head.loss(cfg, p, batch, key, train=False)[0]
-
-    def run(p):
-        def step(carry, key):
-            p, state = carry
-            grads = jax.grad(lambda q: head.loss(cfg, q, batch, key)[0])(p)
-            updates, state = opt.update(grads, state, p)
-            return (optax.apply_updates(p, updates), state), None
-
-        (trained, _), _ = jax.lax.scan(step, (p, opt.init(p)), jax.random.split(jax.random.key(7), steps))
-        probe = jax.random.key(8)
-        return trained, loss_at(p, probe), loss_at(trained, probe)
-
-    return jax.jit(run, compiler_options={"xla_backend_optimization_level": 0})(params)
-
-
 def test_a_few_adamw_steps_lower_the_loss(params, batch):
     # measured 185.5 → 146.1 (the ε-prediction loss at one fixed noise draw; lr 0 leaves it equal)
-    _, before, after = train_steps(heads.policy_head(CFG), CFG, params, batch, steps=60, lr=3e-3)
+    _, before, after = train_steps(CFG, params, batch, steps=60, lr=3e-3)
     assert after < 0.85 * before, (before, after)
 
 
