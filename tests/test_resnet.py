@@ -76,8 +76,11 @@ def test_batchnorm_state_dict_loads_with_replaced_classifier(reference):
     # the trunk alone (ACT's backbone) takes the same state_dict without its classifier
     trunk = resnet.from_torchvision(TRUNK, sd, classifier="replace")
     assert "fc" not in trunk
-    with pytest.raises(ConvertError, match=r"'fc.weight': expected shape \(512, 512\), got \(1000, 512\)"):
+    with pytest.raises(
+        ConvertError, match=r"'fc.weight': expected shape \(512, 512\), got \(1000, 512\)"
+    ) as err:
         resnet.from_torchvision(R18, sd)
+    assert "classifier='replace'" in str(err.value)
     with pytest.raises(ValueError, match="needs params"):
         resnet.from_torchvision(R18, sd, classifier="replace")
 

@@ -72,6 +72,10 @@ def test_shapes_and_what_the_loss_reads(params, batch):
         for step in (0, 1):
             obs = {**batch["obs"], key: batch["obs"][key].at[:, step].set(0)}
             assert not np.allclose(rgb_dp.encode(CFG, params, obs), cond, atol=1e-6), (key, step)
+    with pytest.raises(ValueError, match="image/head: expected uint8"):
+        rgb_dp.encode(
+            CFG, params, {**batch["obs"], "image/head": batch["obs"]["image/head"].astype(jnp.int32)}
+        )
     with pytest.raises(KeyError, match="'image/left_wrist' missing"):
         rgb_dp.encode(CFG, params, {k: v for k, v in batch["obs"].items() if k != "image/left_wrist"})
 

@@ -305,9 +305,15 @@ def from_torchvision(
                     problems.append(f"key {key!r}: expected shape {shape[:ndim]}, got {got}")
     problems += [f"unexpected key {k!r} (shape {np.shape(v)})" for k, v in sd.items()]
     if problems:
+        hint = (
+            "\n(the classifier does not fit: classifier='replace' keeps a fresh output layer instead)"
+            if any("'fc." in p for p in problems)
+            else ""
+        )
         raise ConvertError(
             f"state dict does not match a torchvision ResNet for {cfg} ({len(problems)} problem(s)):\n  "
             + "\n  ".join(problems)
+            + hint
         )
     if classifier == "replace" and cfg.out_dim is not None:
         out["fc"] = params["fc"]

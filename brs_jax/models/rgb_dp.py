@@ -121,7 +121,7 @@ def _images(cfg: RGBDPConfig, obs: dict[str, Any], cam: str) -> jax.Array:
         raise KeyError(
             f"observation key {key!r} missing (RGBDPConfig.cameras={cfg.cameras}; got {sorted(obs)})"
         )
-    return obs[key]
+    return resnet.to_unit_float(obs[key], key)
 
 
 def encode(cfg: RGBDPConfig, params: Params, obs: dict[str, Any]) -> jax.Array:
