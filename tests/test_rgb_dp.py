@@ -4,13 +4,14 @@ the shared DDIM sampler (determinism, prepared constants), a falling loss, the p
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brs_jax import diffusion, layout, networks
+from brs_jax import config, diffusion, layout, networks
 from brs_jax.models import act, heads, resnet, rgb_dp
 from tests.fixtures.small_image_models import (
     SMALL_ACT,
@@ -103,6 +104,15 @@ def test_a_few_adamw_steps_lower_the_loss(params, batch):
     # measured 185.5 → 146.1 (the ε-prediction loss at one fixed noise draw; lr 0 leaves it equal)
     _, before, after = train_steps(CFG, params, batch, steps=60, lr=3e-3)
     assert after < 0.85 * before, (before, after)
+
+
+def test_configs_round_trip_through_json():
+    # what a checkpoint or bundle stores (config.to_dict / from_dict, strict), the nested ResNetConfig included
+    for cfg in (rgb_dp.RGBDPConfig(), act.ACTConfig(), CFG, SMALL_ACT):
+        back = config.from_dict(type(cfg), json.loads(json.dumps(config.to_dict(cfg))), "model")
+        assert back == cfg and hash(back) == hash(cfg)
+    with pytest.raises(config.ConfigError, match="widthz"):
+        config.from_dict(rgb_dp.RGBDPConfig, {"resnet": {"widthz": [8]}}, "model")
 
 
 def test_policy_head_dispatch():
