@@ -1,9 +1,12 @@
-"""ACT: parameter counts (paper-sized and CPU-sized), shapes, the L1 and KL terms against numpy on a fixed
-batch, padding, dropout and determinism, temporal ensembling against ACT's own loop, a falling loss."""
+"""ACT: parameter counts (paper-sized and CPU-sized), shapes, parity with ACT's own DETRVAE, the L1 and KL
+terms against numpy on a fixed batch, padding, dropout and determinism, temporal ensembling against ACT's
+own loop, a falling loss."""
 
 from __future__ import annotations
 
 import dataclasses
+import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +26,7 @@ from tests.fixtures.small_image_models import (
 )
 
 CFG = SMALL_ACT
+FIXTURE = Path(__file__).parent / "fixtures" / "torch_act_reference.npz"
 
 
 @pytest.fixture(scope="module")
@@ -60,12 +64,79 @@ def test_shapes(params, batch):
     assert chunk.shape == (3, 8, layout.ACTION_DIM)
     # inference: zero latent, no dropout, the key is irrelevant; the image tokens are 1 × (2 cameras · 2) wide
     np.testing.assert_array_equal(act_act(CFG, params, batch["obs"], jax.random.key(1)), chunk)
-    tokens, pos = jax.jit(act._image_tokens, static_argnums=0)(CFG, params, step)
+    features = jax.jit(act.image_features, static_argnums=0)(CFG, params, step)
+    assert features.shape == (3, 2, 1, 2, 32)  # (B, camera, h, w, C): 32×64 → 1×2
+    tokens, pos = act._image_tokens(CFG, params, features)
     assert tokens.shape == (3, 4, CFG.hidden_dim) and pos.shape == (4, CFG.hidden_dim)
     # ACT concatenates each camera's own embedding along the width: both cameras get the same positions
     np.testing.assert_array_equal(pos[:2], pos[2:])
     with pytest.raises(ValueError, match="chunk_size=8"):
         act.loss(CFG, params, {**batch, "actions": batch["actions"][:, :, :5]}, jax.random.key(0))
+
+
+_ACT_RENAMES = {  # ACT module → brs-jax params path (the rest of the key keeps its names)
+    "input_proj_robot_state": "prop_proj",
+    "cls_embed": "cvae.cls_embed",
+    "encoder_action_proj": "cvae.action_proj",
+    "encoder_joint_proj": "cvae.prop_proj",
+    "latent_proj": "cvae.latent_proj",
+}
+
+
+def _params_from_act(sd: dict, template: dict) -> dict:
+    """ACT's state_dict → brs-jax params (a test-only mapping; the backbone stays the template's)."""
+    params = jax.tree.map(np.asarray, template)
+    done = set()
+    for key, value in sd.items():
+        if key == "pos_table" or key.startswith("is_pad_head."):
+            continue
+        path = re.sub(r"^transformer\.(encoder|decoder)\.layers\.(\d+)\.", r"\1.layer_\2.", key)
+        path = re.sub(r"^transformer\.decoder\.norm\.", "decoder.norm.", path)
+        path = re.sub(r"^encoder\.layers\.(\d+)\.", r"cvae.encoder.layer_\1.", path)
+        path = path.replace("multihead_attn", "cross_attn").replace(".in_proj_", ".in_proj.")
+        head, _, rest = path.partition(".")
+        *names, leaf = f"{_ACT_RENAMES.get(head, head)}.{rest}".split(".")
+        node = params
+        for n in names[:-1]:
+            node = node[n]
+        if isinstance(node[names[-1]], np.ndarray):  # nn.Embedding: the weight is the table
+            node, leaf = node, names[-1]
+            want = value
+        else:
+            node = node[names[-1]]
+            leaf = {"weight": "scale" if "scale" in node else "kernel", "bias": "bias"}[leaf]
+            want = value[:, :, 0, 0].T if value.ndim == 4 else (value.T if value.ndim == 2 else value)
+        assert node[leaf].shape == want.shape, (key, node[leaf].shape, want.shape)
+        node[leaf] = want
+        done.add((*names, leaf))
+    n_leaves = len(jax.tree.leaves(template)) - len(jax.tree.leaves(template["backbone"]))
+    assert len(done) == n_leaves, (len(done), n_leaves)  # every non-backbone parameter came from ACT
+    return params
+
+
+def test_matches_acts_own_detrvae():
+    ref = np.load(FIXTURE)
+    cfg = dataclasses.replace(
+        CFG,
+        cameras=("cam0", "cam1"),
+        chunk_size=6,
+        dim_feedforward=48,
+        dec_layers=1,  # ACT reads its first decoder layer's output, brs-jax the last: equal for one layer
+        latent_dim=32,  # hard-coded in ACT
+        resnet=resnet.ResNetConfig(widths=(8, 16, 16, 16), blocks=(1, 1, 1, 1), group_size=8, out_dim=None),
+    )
+    sd = {k[3:]: ref[k] for k in ref.files if k.startswith("sd/")}
+    params = _params_from_act(sd, act.init(cfg, jax.random.key(0)))
+    np.testing.assert_allclose(act.sinusoid_table(2 + 6, 32), sd["pos_table"][0], atol=1e-6)
+    obs, features = {"prop": ref["qpos"]}, ref["features"]
+    a_inf = act_predict(cfg, params, obs, features=features)[0]
+    valid = ~ref["is_pad"]
+    a_train, mu, logvar = act_predict(
+        cfg, params, obs, ref["actions"], valid, latent_noise=ref["eps"], features=features
+    )
+    for got, want in ((a_inf, "a_inference"), (mu, "mu"), (logvar, "logvar"), (a_train, "a_train")):
+        err = np.abs(np.asarray(got) - ref[want]) / np.maximum(1.0, np.abs(ref[want]))
+        assert err.max() < 1e-5, (want, err.max())
 
 
 def test_l1_and_kl_against_numpy(params, batch):

@@ -287,18 +287,28 @@ def _decode(
 # --- the model --------------------------------------------------------------------------------------------
 
 
-def _image_tokens(cfg: ACTConfig, params: Params, obs_step: dict[str, Any]) -> tuple[jax.Array, np.ndarray]:
-    """Image tokens (B, h·n_cam·w, E) and their position embedding (h·n_cam·w, E): one backbone pass over
-    all cameras, the feature maps side by side along the width (ACT's ``torch.cat(..., axis=3)``)."""
+def image_features(cfg: ACTConfig, params: Params, obs_step: dict[str, Any]) -> jax.Array:
+    """The shared backbone over every camera of one step: (B, n_cam, h, w, feature_dim), cameras in
+    ``cfg.cameras`` order (one ResNet pass; the cameras' images must have one size)."""
     missing = [image_key(c) for c in cfg.cameras if image_key(c) not in obs_step]
     if missing:
         raise KeyError(
             f"observation keys {missing} missing (ACTConfig.cameras={cfg.cameras}; got {sorted(obs_step)})"
         )
+    sizes = {image_key(c): tuple(jnp.shape(obs_step[image_key(c)])) for c in cfg.cameras}
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"ACT's cameras share one backbone pass and need one image shape, got {sizes}")
     images = jnp.stack(
         [resnet.to_unit_float(obs_step[image_key(c)], image_key(c)) for c in cfg.cameras], axis=1
     )
-    feats = dense(params["input_proj"], resnet.feature_map(cfg.resnet, params["backbone"], images))
+    return resnet.feature_map(cfg.resnet, params["backbone"], images)
+
+
+def _image_tokens(cfg: ACTConfig, params: Params, features: jax.Array) -> tuple[jax.Array, np.ndarray]:
+    """Image tokens (B, h·n_cam·w, E) and their position embedding (h·n_cam·w, E) from the backbone's
+    features: projected, the cameras' maps side by side along the width (ACT's ``torch.cat(..., axis=3)``),
+    each camera with its own copy of the 2-D sine embedding."""
+    feats = dense(params["input_proj"], features)
     b, n_cam, h, w, e = feats.shape
     tokens = jnp.transpose(feats, (0, 2, 1, 3, 4)).reshape(b, h * n_cam * w, e)
     pos = np.tile(sine_embedding_2d(h, w, e)[:, None], (1, n_cam, 1, 1)).reshape(h * n_cam * w, e)
@@ -314,16 +324,20 @@ def predict(
     *,
     latent_noise: jax.Array | None = None,
     dropout_key: jax.Array | None = None,
+    features: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array | None, jax.Array | None]:
     """One observation step (``prop`` (B, 21), ``image/<cam>`` (B, H, W, 3)) → (chunk (B, k, 21), μ, log σ²).
 
     Training (``actions`` (B, k, 21), ``valid`` (B, k) bool, ``latent_noise`` (B, latent)): the CVAE encoder
     gives μ, log σ² and z = μ + σ·noise. Inference (no actions): z = 0, μ = log σ² = None. ``dropout_key``
-    enables dropout (p = ``cfg.dropout``) at every site.
+    enables dropout (p = ``cfg.dropout``) at every site. ``features`` (B, n_cam, h, w, C) replaces the
+    backbone's :func:`image_features` (then ``obs_step`` needs only ``prop``).
     """
     prop = jnp.asarray(obs_step["prop"], jnp.float32)
     b, e = prop.shape[0], cfg.hidden_dim
-    img, img_pos = _image_tokens(cfg, params, obs_step)
+    if features is None:
+        features = image_features(cfg, params, obs_step)
+    img, img_pos = _image_tokens(cfg, params, features)
     n_cvae = 0 if actions is None else 2 + cfg.chunk_size
     sites = _dropout_sites(cfg, b, n_cvae, 2 + img.shape[1])
     keeps = iter(networks._dropout_keeps(dropout_key, sites, cfg.dropout))
