@@ -118,7 +118,7 @@ def _summary(replies: list, wall: float) -> dict:
     }
 
 
-def _fuzz(url: str, n: int, points: int, task: layout.TaskSpec) -> dict:
+def _fuzz(url: str, n: int, points: int) -> dict:
     """The fuzz campaign: ``n`` messages, each checked; the rate counts only the round trips."""
     from websockets.sync.client import connect
 
@@ -128,7 +128,7 @@ def _fuzz(url: str, n: int, points: int, task: layout.TaskSpec) -> dict:
     failures: list[str] = []
     busy = {"error": [0, 0.0], "valid": [0, 0.0]}  # kind -> [messages, seconds of round trips]
     with connect(url, compression=None, max_size=None) as ws:
-        for m in fuzz_messages(np.random.default_rng(17), n, max_points=points, task=task):
+        for m in fuzz_messages(np.random.default_rng(17), n, max_points=points):
             t = time.perf_counter()
             ws.send(m.data)
             reply = protocol.unpack(ws.recv(timeout=120))
@@ -196,7 +196,7 @@ def main() -> None:
             runs = {1: _summary(paired, 0.0)}
             runs |= {n: _clients(url, n, args.requests, args.warmup, task, args.points) for n in args.clients}
             if args.fuzz_messages:
-                fuzz = _fuzz(url, args.fuzz_messages, args.points, task)
+                fuzz = _fuzz(url, args.fuzz_messages, args.points)
                 with PolicyClient(url) as client:
                     stats = client.metadata()["stats"]
                 out["fuzz_messages"] = fuzz["messages"]

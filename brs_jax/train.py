@@ -701,7 +701,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from brs_jax.compile_cache import enable_compilation_cache
 
     absl_logging.set_verbosity(absl_logging.ERROR)  # orbax logs every save at WARNING
-    enable_compilation_cache()
+    if jax.process_count() == 1:
+        # Not across processes: there process 0 loads the train step from the persistent cache while the
+        # others compile it, and the first gloo all-reduce then waits forever (found 2026-12-17).
+        enable_compilation_cache()
     try:
         cfg = load_experiment(args.config, args.overrides)
     except (config_lib.ConfigError, ValueError) as e:  # ModelConfig/DataConfig checks raise ValueError

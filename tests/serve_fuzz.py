@@ -18,6 +18,7 @@ import numpy as np
 
 from brs_jax import layout, protocol
 from brs_jax.observation import PHYSICAL_RANGES
+from tests.test_policy import raw_obs
 
 _F32_MAX = float(np.finfo(np.float32).max)
 
@@ -27,20 +28,6 @@ class FuzzMessage:
     data: bytes | str  # the frame (a str goes as a text frame)
     field: str | None  # the field the error must name; None: a valid request, answered with actions
     what: str  # the mutation, for failure messages
-
-
-def _obs(rng: np.random.Generator, points: int, task: layout.TaskSpec) -> dict[str, np.ndarray]:
-    obs = {
-        "odom/base_velocity": rng.uniform(-0.3, 0.3, 3).astype(np.float32),
-        "qpos/torso": rng.uniform(layout.TORSO_LOW, layout.TORSO_HIGH).astype(np.float32),
-        "qpos/left_arm": rng.uniform(layout.ARM_LOW, layout.ARM_HIGH).astype(np.float32),
-        "qpos/right_arm": rng.uniform(layout.ARM_LOW, layout.ARM_HIGH).astype(np.float32),
-        "qpos/left_gripper": np.float32(rng.uniform(0, 100)),
-        "qpos/right_gripper": np.float32(rng.uniform(0, 100)),
-    }
-    obs["pointcloud/xyz"] = rng.uniform(task.pcd_xyz_min, task.pcd_xyz_max, (points, 3)).astype(np.float32)
-    obs["pointcloud/rgb"] = rng.integers(0, 256, (points, 3), dtype=np.uint8)
-    return obs
 
 
 def _huge(rng: np.random.Generator, size: int | None = None) -> Any:
@@ -53,11 +40,9 @@ def _pick(rng: np.random.Generator, options: list[Any]) -> Any:
     return options[int(rng.integers(len(options)))]
 
 
-def fuzz_messages(
-    rng: np.random.Generator, n: int, *, max_points: int, task: layout.TaskSpec
-) -> Iterator[FuzzMessage]:
-    """``n`` messages for a point-cloud model accepting up to ``max_points`` points, cycling through every
-    mutation kind, each drawn from ``rng``."""
+def fuzz_messages(rng: np.random.Generator, n: int, *, max_points: int) -> Iterator[FuzzMessage]:
+    """``n`` messages for a point-cloud model of ``tests.test_policy.TASK`` accepting up to ``max_points``
+    points, cycling through every mutation kind, each drawn from ``rng``."""
     prop = list(layout.PROP_KEYS)
     cloud = [layout.POINTCLOUD_XYZ, layout.POINTCLOUD_RGB]
 
@@ -69,7 +54,7 @@ def fuzz_messages(
         } | top
 
     def base() -> dict[str, np.ndarray]:
-        return _obs(rng, int(rng.integers(1, max_points + 1)), task)
+        return raw_obs(rng, int(rng.integers(1, max_points + 1)))
 
     def pack(msg: Any) -> bytes:
         return msgpack.packb(msg, use_bin_type=True)
@@ -113,7 +98,7 @@ def fuzz_messages(
         return FuzzMessage(pack(request(obs)), f"obs/{k}", f"{k} of shape {shape}")
 
     def too_many_points() -> FuzzMessage:
-        obs = _obs(rng, max_points + int(rng.integers(1, 64)), task)
+        obs = raw_obs(rng, max_points + int(rng.integers(1, 64)))
         return FuzzMessage(pack(request(obs)), f"obs/{layout.POINTCLOUD_XYZ}", "too many points")
 
     def missing_key() -> FuzzMessage:

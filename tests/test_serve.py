@@ -4,6 +4,7 @@ clients that vanish mid-request, oversized frames, the health endpoint, and no c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -11,6 +12,7 @@ import sys
 import threading
 import time
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import jax
@@ -21,6 +23,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from brs_jax import layout, protocol
+from brs_jax.checkpoint import save_bundle
 from brs_jax.client import PolicyClient, ServerError
 from brs_jax.policy import Policy
 from tests.test_policy import raw_obs, reference_chunk, save_tiny_bundle
@@ -67,18 +70,29 @@ def start_server(
     return ready[0].split()[1], proc
 
 
+@contextlib.contextmanager
+def serving(tmp: Path, bundle=None, *args: str) -> Iterator[Server]:
+    """A server process for ``bundle`` (default: the tiny test bundle), saved under ``tmp``, until exit."""
+    if bundle is None:
+        bundle = save_tiny_bundle(tmp / "bundle")
+    else:
+        save_bundle(tmp / "bundle", bundle)
+    stderr = tmp / "server.stderr"
+    url, proc = start_server(tmp / "bundle", stderr, *args)
+    try:
+        yield Server(url, proc, bundle, stderr)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+        proc.stdout.close()
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("serve")
-    bundle = save_tiny_bundle(tmp / "bundle")
-    stderr = tmp / "server.stderr"
-    url, proc = start_server(
-        tmp / "bundle", stderr, "--max-points", str(MAX_POINTS), "--batch-buckets", "1,8"
-    )
-    yield Server(url, proc, bundle, stderr)
-    proc.terminate()
-    proc.wait(30)
-    proc.stdout.close()
+    with serving(
+        tmp_path_factory.mktemp("serve"), None, "--max-points", str(MAX_POINTS), "--batch-buckets", "1,8"
+    ) as s:
+        yield s
 
 
 def keyed(i: int) -> np.ndarray:

@@ -14,8 +14,8 @@ from brs_jax import layout, protocol
 from brs_jax.client import PolicyClient, ServerError
 from brs_jax.policy import Policy
 from tests.serve_fuzz import check_reply, fuzz_messages
-from tests.test_policy import TASK, raw_obs, save_tiny_bundle
-from tests.test_serve import Server, keyed, start_server
+from tests.test_policy import raw_obs
+from tests.test_serve import Server, keyed, serving
 
 MAX_POINTS = 128
 MAX_QUEUE, MAX_SESSION_QUEUE = 32, 4
@@ -23,17 +23,10 @@ MAX_QUEUE, MAX_SESSION_QUEUE = 32, 4
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("serve_faults")
-    bundle = save_tiny_bundle(tmp / "bundle")
-    stderr = tmp / "server.stderr"
-    url, proc = start_server(
-        tmp / "bundle", stderr, "--max-points", str(MAX_POINTS), "--batch-buckets", "1,8",
-        "--max-queue", str(MAX_QUEUE), "--max-session-queue", str(MAX_SESSION_QUEUE), "--log-level", "INFO",
-    )  # fmt: skip
-    yield Server(url, proc, bundle, stderr)
-    proc.terminate()
-    proc.wait(30)
-    proc.stdout.close()
+    args = ("--max-points", str(MAX_POINTS), "--batch-buckets", "1,8", "--max-queue", str(MAX_QUEUE),
+            "--max-session-queue", str(MAX_SESSION_QUEUE), "--log-level", "INFO")  # fmt: skip
+    with serving(tmp_path_factory.mktemp("serve_faults"), None, *args) as s:
+        yield s
 
 
 def _wait_idle(server: Server, timeout: float = 60.0) -> dict:
@@ -68,7 +61,7 @@ def test_a_joint_value_no_robot_reads_is_refused_and_leaves_the_session_as_it_wa
 
 
 def test_390_fuzzed_messages_each_get_the_reply_naming_their_field(server):
-    messages = list(fuzz_messages(np.random.default_rng(17), 390, max_points=MAX_POINTS, task=TASK))
+    messages = list(fuzz_messages(np.random.default_rng(17), 390, max_points=MAX_POINTS))
     before = server.health()["stats"]
     failures, kinds = [], set()
     with connect(server.url, compression=None, max_size=None) as ws:
@@ -132,27 +125,22 @@ def test_a_client_hanging_up_drops_its_queued_work(server, rng):
 def test_non_finite_actions_are_never_sent_nor_stored(tmp_path, rng):
     """A bundle whose weights went NaN (a diverged export): every step's result is non-finite. The server
     answers each with an error and keeps the session at step 0, instead of sending NaN actions."""
+    import dataclasses
+
     import jax
 
-    from brs_jax.checkpoint import save_bundle
     from tests.test_policy import tiny_bundle
 
     good = tiny_bundle()
-    save_bundle(tmp_path / "nan", good.__class__(jax.tree.map(lambda x: x * np.nan, good.params),
-                                                 good.model_config, good.norm_stats, good.meta))  # fmt: skip
-    url, proc = start_server(
-        tmp_path / "nan", tmp_path / "stderr", "--max-points", "64", "--batch-buckets", "1"
-    )
-    try:
-        with PolicyClient(url, session="poisoned") as client:
-            for call in (client.observe, client.infer, client.infer):
-                with pytest.raises(ServerError) as e:
-                    call(raw_obs(rng))
-                assert e.value.code == "internal" and "non-finite" in str(e.value)
-                assert "the session stays at step 0" in str(e.value)
-            stats = client.metadata()["stats"]
-        assert stats["non_finite"] == 3 and stats.get("infer_requests", 0) == 0
-    finally:
-        proc.terminate()
-        proc.wait(30)
-        proc.stdout.close()
+    poisoned = dataclasses.replace(good, params=jax.tree.map(lambda x: x * np.nan, good.params))
+    with (
+        serving(tmp_path, poisoned, "--max-points", "64", "--batch-buckets", "1") as server,
+        PolicyClient(server.url, session="poisoned") as client,
+    ):
+        for call in (client.observe, client.infer, client.infer):
+            with pytest.raises(ServerError) as e:
+                call(raw_obs(rng))
+            assert e.value.code == "internal" and "non-finite" in str(e.value)
+            assert "the session stays at step 0" in str(e.value)
+        stats = client.metadata()["stats"]
+    assert stats["non_finite"] == 3 and stats.get("infer_requests", 0) == 0

@@ -145,6 +145,23 @@ def _event_tags(workdir):
     return tags
 
 
+def _sigkill_once(cmd, env, log, ready, what):
+    """Start a trainer, SIGKILL it as soon as ``ready()`` holds (polled every 10 ms)."""
+    with log.open("w") as err:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        deadline = time.monotonic() + 240
+        while not ready():
+            assert proc.poll() is None, f"trainer exited early: {log.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"the run never reached {what}"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")
@@ -218,22 +235,10 @@ def killed_and_resumed(data, tmp_path_factory):
     root = tmp_path_factory.mktemp("killed")
     workdir, marker, log = root / "run", root / "at_step_3", root / "stderr.txt"
     hook = ("eval.every=1", "eval.hooks=('tests.test_train_run:block_at_step_3',)")
-    with log.open("w") as err:
-        proc = subprocess.Popen(
-            _cmd(data, workdir, *hook), cwd=REPO, env=_env(**{MARKER_ENV: str(marker)}),
-            stdout=subprocess.DEVNULL, stderr=err,
-        )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 240
-        while not (marker.exists() and (workdir / "checkpoints" / "2").is_dir()):
-            assert proc.poll() is None, f"trainer exited early: {log.read_text()[-3000:]}"
-            assert time.monotonic() < deadline, "the run never reached a durable step-2 checkpoint"
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGKILL)
-        assert proc.wait(timeout=30) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    _sigkill_once(
+        _cmd(data, workdir, *hook), _env(**{MARKER_ENV: str(marker)}), log,
+        lambda: marker.exists() and (workdir / "checkpoints" / "2").is_dir(), "a durable step-2 checkpoint",
+    )  # fmt: skip
     killed_steps = _steps(workdir)
     hook = (
         "train.num_steps=8",
@@ -263,19 +268,8 @@ def test_sigkill_at_the_first_compile_then_two_resumes_is_bitwise_exact(full_run
     both sides of --resume."""
     workdir, log = tmp_path / "run", tmp_path / "stderr.txt"
     env = _env(BRS_JAX_CACHE_DIR=str(tmp_path / "empty_xla_cache"))
-    with log.open("w") as err:
-        proc = subprocess.Popen(_cmd(data, workdir), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
-    try:
-        deadline = time.monotonic() + 240
-        while not (workdir / "metrics.csv").exists():  # created right before the first step compiles
-            assert proc.poll() is None, f"trainer exited early: {log.read_text()[-3000:]}"
-            assert time.monotonic() < deadline, "the run never created its metrics.csv"
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)
-        assert proc.wait(timeout=30) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    # metrics.csv is created right before the first step compiles.
+    _sigkill_once(_cmd(data, workdir), env, log, (workdir / "metrics.csv").exists, "its metrics.csv")
     assert _steps(workdir) == [] and read_csv(workdir / "metrics.csv") == []
     first = _cmd(data, workdir, "train.num_steps=2")
     first = [*first[:-1], "--resume", first[-1]]  # an override after --resume, others before it
