@@ -119,6 +119,10 @@ def test_policy_head_dispatch():
     assert heads.policy_head(CFG).family == "rgb_dp" and heads.policy_head(CFG).act is rgb_dp.sample
     assert heads.policy_head(SMALL_ACT).loss is act.loss
     assert heads.policy_head(networks.ModelConfig()).act is diffusion.sample
+    for cfg in (CFG, SMALL_ACT, networks.ModelConfig()):
+        assert heads.config_class(heads.policy_head(cfg).family) is type(cfg)
+    with pytest.raises(ValueError, match="unknown model family 'dp4'"):
+        heads.config_class("dp4")
     with pytest.raises(TypeError, match="no policy head for a ResNetConfig config"):
         heads.policy_head(resnet.ResNetConfig())
     with pytest.raises(ValueError, match="unet_n_groups=5 does not divide"):

@@ -69,3 +69,12 @@ def policy_head(cfg: Any) -> PolicyHead:
         known = ", ".join(t.__name__ for t in HEADS)
         raise TypeError(f"no policy head for a {type(cfg).__name__} config; expected one of {known}")
     return head
+
+
+def config_class(family: str) -> type:
+    """The config type of a family name (``PolicyHead.family``), e.g. to restore a config stored as JSON
+    next to its family."""
+    for cls, head in HEADS.items():
+        if head.family == family:
+            return cls
+    raise ValueError(f"unknown model family {family!r}; expected one of {[h.family for h in HEADS.values()]}")
