@@ -37,11 +37,14 @@ class LiftBoxConfig(PutBoxOnShelfConfig):
     box_x: tuple[float, float] = (0.95, 1.4)
     box_y: tuple[float, float] = (-0.25, 0.25)
     box_yaw: float = 0.35
-    # 2,208 rays (head 48 × 30, wrists 24 × 16 each), a random 512 of those that hit inside the crop box: the
+    # Torso joint 3 leaned forward: the head camera looks 49° down and sees the floor from 0.5 m ahead of the
+    # robot (standing, 20° down, it sees the floor only beyond 1.2 m, so the box leaves its view on the way).
+    start_torso: tuple[float, float, float, float] = (0.0, 0.0, -0.5, 0.0)
+    # 3,328 rays (head 64 × 40, wrists 24 × 16 each), a random 512 of those that hit inside the crop box: the
     # cloud the recipe's PointNet reads as it is (configs/lift_box_pointcloud_cpu.py), in training and in
     # closed loop alike, as the robot's fusion node hands the policy its final point count.
     pointcloud: PointCloudConfig = dataclasses.field(
-        default_factory=lambda: PointCloudConfig(head_rays=(48, 30), wrist_rays=(24, 16), num_points=512)
+        default_factory=lambda: PointCloudConfig(head_rays=(64, 40), wrist_rays=(24, 16), num_points=512)
     )
     lift_height: float = 0.1  # m of box bottom above the floor that counts as lifted
 
@@ -54,11 +57,18 @@ class LiftBox(PutBoxOnShelf):
     config: LiftBoxConfig
 
     def _task_spec(self) -> layout.TaskSpec:
-        # Robot frame: the box is 0.5–1.7 m ahead and up to ±0.8 m aside; it is lifted to ~1 m.
+        # Base-COM frame: the box is 0.5–1.7 m ahead and up to ±0.8 m aside, and is lifted to ~1 m. The crop
+        # starts 1.25 cm above the floor (z = -0.1825 here) and ahead of the robot's own base, so the 512
+        # points go to the box, the arms and the clutter instead of the floor (the Jetson node's
+        # hand-picked spatial cutoff does the same on the real robot).
         return layout.TaskSpec(
-            pcd_x_range=(0.0, 1.9), pcd_y_range=(-0.9, 0.9), pcd_z_range=(-0.3, 1.4),
+            pcd_x_range=(0.25, 1.9), pcd_y_range=(-0.9, 0.9), pcd_z_range=(-0.17, 1.4),
             horizon_steps=self.config.episode_steps,
         )  # fmt: skip
+
+    def _task_reset(self, rng: jax.Array) -> tuple[jax.Array, dict[str, Any]]:
+        q, task = super()._task_reset(rng)
+        return q.at[self.upper_qadr[:4]].set(jnp.asarray(self.config.start_torso, jnp.float32)), task
 
     @property
     def sub_tasks(self) -> tuple[str, ...]:
