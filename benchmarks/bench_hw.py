@@ -8,6 +8,8 @@ Prints one JSON line:
   loop_hz         iterations per second of the teleop control loop (target 100 Hz) over ``--seconds``: JoyLo
                   in bilateral mode on the emulated bus, Joy-Con reports at 66 Hz, the simulated R1
                   (wipe_table, native MuJoCo) ticking in real time in its own thread, recording at 10 Hz
+  bilateral_hz    iterations per second of JoyLo's bilateral current loop (its own thread, target 500 Hz,
+                  goal >= 400 Hz) beside that teleop loop, over the same window
   loop_work_ms    median time an iteration works (the rest of the 10 ms it sleeps), robot_tick_hz the R1
                   interface's own tick rate, overruns the iterations that missed their deadline by a period
 
@@ -45,7 +47,7 @@ sys.path.insert(0, ROOT)  # the emulator and the HID fakes live under tests/hw
 
 from brs_jax.hw import dynamixel as dxl  # noqa: E402
 from brs_jax.hw.joycon import AxisCalibration, JoyConDevice, StickCalibration  # noqa: E402
-from brs_jax.hw.joylo import JoyLoArms  # noqa: E402
+from brs_jax.hw.joylo import BilateralLoop, JoyLoArms  # noqa: E402
 from brs_jax.hw.recorder import Recorder  # noqa: E402
 from brs_jax.hw.robot import R1Interface, SafetyConfig  # noqa: E402
 from brs_jax.hw.teleop import JoyLoJoyCons, Teleop  # noqa: E402
@@ -104,7 +106,8 @@ def bench_loop(port: str, seconds: float, warmup_s: float, latency_ms: float) ->
     joylo.connect("bilateral")
     joylo.calibrate()
     hids = {s: FakeJoyConHID() for s in ("left", "right")}
-    station = JoyLoJoyCons(joylo, {s: JoyConDevice(s, hids[s]).open() for s in hids}, sticks)
+    bilateral = BilateralLoop(joylo, hz=500.0)  # JoyLo's read + current write on its own thread
+    station = JoyLoJoyCons(joylo, {s: JoyConDevice(s, hids[s]).open() for s in hids}, sticks, loop=bilateral)
     stop = threading.Event()
 
     def joycons() -> None:  # the controllers' ~66 Hz report stream; A at the start: recording on
@@ -125,11 +128,14 @@ def bench_loop(port: str, seconds: float, warmup_s: float, latency_ms: float) ->
             teleop.begin()
             feeder.start()
             teleop.run(duration=warmup_s)
-            n0, t0 = teleop.iterations, time.perf_counter()
+            n0, b0, t0 = teleop.iterations, bilateral.iterations, time.perf_counter()
             teleop.run(duration=seconds)
-            hz = (teleop.iterations - n0) / (time.perf_counter() - t0)
+            elapsed = time.perf_counter() - t0
+            hz = (teleop.iterations - n0) / elapsed
             result = {
                 "loop_hz": round(hz, 2),
+                "bilateral_hz": round((bilateral.iterations - b0) / elapsed, 1),
+                "bilateral_target_hz": 500.0,
                 "loop_target_hz": teleop.cfg.hz,
                 "loop_work_ms": round(teleop.loop.work_ms(), 3),
                 "loop_overruns": teleop.loop.overruns,
