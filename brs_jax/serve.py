@@ -312,7 +312,7 @@ class PolicyServer:
             "stats": {
                 **dict(self.stats),
                 "sessions": len(self._sessions),
-                "queued": self._outstanding.total(),
+                "queued": self.outstanding(),
                 **self._compile_stats(),
             },
         }
@@ -406,6 +406,11 @@ class PolicyServer:
             log.exception("unexpected error handling a message")
             self.stats["internal_errors"] += 1
             return protocol.error_reply(protocol.INTERNAL, "", f"{type(e).__name__}: {e}", rid)
+
+    def outstanding(self) -> int:
+        """Requests accepted and not yet answered or dropped, over all sessions (``stats.queued``)."""
+        with self._outstanding_lock:  # the worker changes the counter while the loop reads it
+            return self._outstanding.total()
 
     def _admit(self, work: Work) -> str:
         """Count ``work`` as outstanding, or say which limit it would break (then it is not counted)."""
