@@ -82,9 +82,8 @@ def repair_csv(path: str | Path, start_step: int, saved: SavedMetrics | None = N
     lines = text.splitlines()
     header = lines[:1] == [",".join(CSV_HEADER)]
     body = lines[1:] if header else lines
-    partial = (
-        body[-1:] if text and not text.endswith("\n") else []
-    )  # cut short by a kill: so may its value be
+    # A last line without its newline was cut short by a kill, and so may its value be.
+    partial = body[-1:] if text and not text.endswith("\n") else []
     rows = list(csv.reader(body[: len(body) - len(partial)]))
     valid = [r for r in rows if _valid_row(r)]
     kept = [r for r in valid if int(r[0]) <= start_step]
