@@ -195,10 +195,12 @@ class _EpisodeChecker:
         r = PHYSICAL_RANGES[spec.physical]
         if x.ndim == 2 and len(r.low) > 1:
             x = x[:, : len(r.low)]
-        # Grippers are checked for their stroke range by check_grippers; here only for garbage.
-        for slack, severity in ((_GARBAGE_SPANS, "error"), (0.0, "warning")):
+        levels = [(_GARBAGE_SPANS, "error")]
+        if len(r.low) > 1:  # grippers get their stroke-range warnings from check_grippers
+            levels.append((0.0, "warning"))
+        for slack, severity in levels:
             bad = r.outside(x, slack)
-            if bad is not None and not (severity == "warning" and len(r.low) == 1):
+            if bad is not None:
                 count, index, value = bad
                 self.add(
                     spec.key,
@@ -215,8 +217,8 @@ class _EpisodeChecker:
         d = read_object(self.g, keys.PCD_MASK)
         with reading(self.file, self.episode, keys.PCD_MASK):
             real = np.concatenate(
-                [d[s : s + _CHUNK_FRAMES].reshape(-1, d.shape[1]).any(axis=1) for s in range(0, d.shape[0], _CHUNK_FRAMES)]
-            )  # fmt: skip
+                [d[s : s + _CHUNK_FRAMES].any(axis=1) for s in range(0, d.shape[0], _CHUNK_FRAMES)]
+            )
         empty = np.flatnonzero(~real)
         if len(empty) == len(real):
             self.add(
