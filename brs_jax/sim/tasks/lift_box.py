@@ -77,11 +77,7 @@ class LiftBox(PutBoxOnShelf):
     def _task_evaluate(
         self, state: State, data: mjx.Data, task: dict[str, Any], in_contact: jax.Array
     ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array], dict[str, Any]]:
-        p, _ = self.box_pose(data)
-        half = task["box_half"]
-        reached = self._grasp_possible(data, task)
-        grasped = task["grasped"]
-        lifted = grasped & (p[2] - half[2] > self.config.lift_height)
-        hands = data.site_xpos[self.grip_sites]
-        reward = -0.1 * jnp.mean(jnp.linalg.norm(hands - p, axis=-1)) + 0.3 * grasped + 1.0 * lifted
-        return reward, lifted, {"reached": reached, "grasped": grasped, "lifted": lifted}, task
+        pick = self.pick_flags(data, task, self.config.lift_height)
+        flags = {k: pick[k] for k in self.sub_tasks}
+        reward = -0.1 * pick["hand_distance"] + 0.3 * pick["grasped"] + 1.0 * pick["lifted"]
+        return reward, pick["lifted"], flags, task

@@ -312,22 +312,33 @@ class PutBoxOnShelf(R1Env):
         speed = jnp.linalg.norm(data.qvel[self.box_dadr : self.box_dadr + 3])
         return inside & height_ok & upright & (speed < 0.05)
 
+    def pick_flags(
+        self, data: mjx.Data, task: dict[str, Any], lift_height: float = 0.1
+    ) -> dict[str, jax.Array]:
+        """The pick's sub-tasks (``reached``, ``grasped``, ``lifted``: held with the box bottom
+        ``lift_height`` above the floor) and ``hand_distance``, the gripping points' mean distance to the box."""
+        p, _ = self.box_pose(data)
+        grasped = task["grasped"]
+        hands = data.site_xpos[self.grip_sites]
+        return {
+            "reached": self._grasp_possible(data, task),
+            "grasped": grasped,
+            "lifted": grasped & (p[2] - task["box_half"][2] > lift_height),
+            "hand_distance": jnp.mean(jnp.linalg.norm(hands - p, axis=-1)),
+        }
+
     def _task_evaluate(
         self, state: State, data: mjx.Data, task: dict[str, Any], in_contact: jax.Array
     ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array], dict[str, Any]]:
-        p, _ = self.box_pose(data)
-        half = task["box_half"]
-        reached = self._grasp_possible(data, task)
-        grasped = task["grasped"]
-        lifted = grasped & (p[2] - half[2] > 0.1)
+        pick = self.pick_flags(data, task)
+        reached, grasped, lifted = pick["reached"], pick["grasped"], pick["lifted"]
         base = data.qpos[self.base_qadr[:2]]
         front = shelf_to_world(task["shelf"], jnp.zeros(3))[:2]
         at_shelf = grasped & (jnp.linalg.norm(base - front) < 0.9)
         on_level = self.box_on_level(data, task)
         placed = on_level & ~grasped
-        hands = data.site_xpos[self.grip_sites]
         reward = (
-            -0.1 * jnp.mean(jnp.linalg.norm(hands - p, axis=-1))
+            -0.1 * pick["hand_distance"]
             + 0.2 * grasped + 0.3 * lifted + 0.2 * at_shelf + 1.0 * placed
         )  # fmt: skip
         flags = {
