@@ -53,6 +53,10 @@ class ModelConfig:
     action_horizon: int = layout.ACTION_HORIZON  # T_a
     num_points: int = layout.NUM_POINTS  # the cloud size fed in (fake_obs, benchmarks); any N works
     prop_dim: int = layout.PROP_DIM
+    # Proprio parts (layout.PROP_KEYS names) the model does not read: zeroed before the prop MLP, in training
+    # and at inference alike. E.g. ("odom/base_velocity",): with the measured base velocity in its input, a
+    # policy can copy the last base command instead of looking where to go (docs/visuomotor.md).
+    prop_exclude: tuple[str, ...] = ()
     # variant switches (module docstring)
     obs_modality: Literal["pointcloud", "goal"] = "pointcloud"
     obs_fusion: Literal["attention", "concat_mlp"] = "attention"
@@ -103,6 +107,11 @@ class ModelConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected one of {allowed}")
+        unknown = [k for k in self.prop_exclude if k not in layout.PROP_SLICES]
+        if unknown:
+            raise ValueError(
+                f"ModelConfig.prop_exclude: unknown {unknown}; expected names from {layout.PROP_KEYS}"
+            )
         if self.embed_dim % self.n_head:
             raise ValueError(
                 f"ModelConfig.embed_dim={self.embed_dim} is not divisible by n_head={self.n_head}"
@@ -634,7 +643,13 @@ def tokenize(cfg: ModelConfig, params: Params, obs: dict[str, jax.Array]) -> jax
 
     ``obs`` holds ``prop`` (..., prop_dim) and ``xyz``/``rgb`` (..., N, 3) or ``goal`` (..., goal_dim).
     """
-    prop = mlp_apply(params["prop_mlp"], jnp.asarray(obs["prop"], jnp.float32), output_activation=True)
+    prop = jnp.asarray(obs["prop"], jnp.float32)
+    if cfg.prop_exclude:
+        keep = np.ones(cfg.prop_dim, np.float32)
+        for k in cfg.prop_exclude:
+            keep[layout.PROP_SLICES[k]] = 0.0
+        prop = prop * keep
+    prop = mlp_apply(params["prop_mlp"], prop, output_activation=True)
     if cfg.obs_modality == "pointcloud":
         xyz = jnp.asarray(obs["xyz"], jnp.float32)
         pts = jnp.concatenate([xyz, jnp.asarray(obs["rgb"], jnp.float32)], axis=-1) if cfg.use_color else xyz

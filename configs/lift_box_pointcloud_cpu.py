@@ -35,6 +35,9 @@ def get_config() -> ExperimentConfig:
         prop_hidden_dim=64,
         diffusion_step_embed_dim=32,
         unet_down_dims=(64,),
+        # Without this the policy copies the measured base velocity (the last command) and never looks
+        # where the box is: docs/visuomotor.md "What did not work".
+        prop_exclude=("odom/base_velocity",),
     )
     data = DataConfig(num_points=NUM_POINTS, val_fraction=0.05)  # paths: set by brs_jax.quickstart
     train = TrainConfig(

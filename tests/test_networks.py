@@ -223,6 +223,21 @@ def test_color_is_ignored_without_use_color():
     assert params["pointnet"]["linear_0"]["kernel"].shape[0] == 3
 
 
+def test_excluded_proprio_parts_are_not_read():
+    cfg = dataclasses.replace(SMALL, prop_exclude=("odom/base_velocity",))
+    params = fx.init(SMALL, jax.random.PRNGKey(0))  # the same parameters: the switch adds none
+    obs = networks.fake_obs(cfg, 2)
+    sl = layout.PROP_SLICES["odom/base_velocity"]
+    moved = dict(obs, prop=obs["prop"].at[..., sl].add(0.5))
+    np.testing.assert_array_equal(networks.tokenize(cfg, params, obs), networks.tokenize(cfg, params, moved))
+    # The reference model reads it, and the switch leaves the other parts alone.
+    assert not np.allclose(networks.tokenize(SMALL, params, obs), networks.tokenize(SMALL, params, moved))
+    torso = dict(obs, prop=obs["prop"].at[..., layout.PROP_SLICES["qpos/torso"]].add(0.5))
+    assert not np.allclose(networks.tokenize(cfg, params, obs), networks.tokenize(cfg, params, torso))
+    with pytest.raises(ValueError, match="prop_exclude"):
+        ModelConfig(prop_exclude=("odom/velocity",))
+
+
 def test_bfloat16_pointnet_is_close_to_float32():
     cfg = dataclasses.replace(SMALL, pointnet_dtype="bfloat16")
     params = fx.init(SMALL, jax.random.PRNGKey(0))  # same parameters: the dtype is not a parameter
