@@ -77,20 +77,24 @@ def teleop_session(tmp_path_factory):
 
     tmp_path = tmp_path_factory.mktemp("teleop")
 
-    backend = SimR1Backend("wipe_table", seed=1, rgbd=RGBD)
-    robot = R1Interface(backend, SafetyConfig(home_speed=4.0, torso_speed=2.0)).start()
     emu = make_joylo_emulator().start()
     for k in range(12):
         emu.hold_joint(k, 0.0)
-    station, hids, _bus = make_station(emu)
-    op = Operator(emu, hids)
-    rec = Recorder(
-        str(tmp_path / "rec"),
-        extra_attrs={keys.ATTR_TASK_SPEC: task_spec_to_json(backend.task_spec)},
-        save_rgbd=True,
-    )
-    teleop = Teleop(robot, station, rec)
+    robot = station = None
     try:
+        # JoyLo first: connecting pings every motor, which must not compete with the simulated robot's
+        # camera thread (a ping lost on a loaded machine fails the whole session); everything started is
+        # closed below whatever fails, so no render thread outlives the test.
+        station, hids, _bus = make_station(emu)
+        backend = SimR1Backend("wipe_table", seed=1, rgbd=RGBD)
+        robot = R1Interface(backend, SafetyConfig(home_speed=4.0, torso_speed=2.0)).start()
+        op = Operator(emu, hids)
+        rec = Recorder(
+            str(tmp_path / "rec"),
+            extra_attrs={keys.ATTR_TASK_SPEC: task_spec_to_json(backend.task_spec)},
+            save_rgbd=True,
+        )
+        teleop = Teleop(robot, station, rec)
         assert robot.wait_homed(60)
         teleop.begin()
         op.joycons()
@@ -116,8 +120,10 @@ def teleop_session(tmp_path_factory):
         teleop.run(duration=0.05)
         rec.wait(60)
     finally:
-        robot.close()
-        station.close()
+        if robot is not None:
+            robot.close()
+        if station is not None:
+            station.close()
         emu.stop()
     from brs_jax.data.convert import convert_recordings
 
