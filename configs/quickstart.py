@@ -9,14 +9,8 @@ Training alone, on a file from ``python -m brs_jax.sim.collect --task wipe_table
 
     python -m brs_jax.train --config configs/quickstart.py --workdir runs/qs_train data.paths='("data/wipe_table.h5",)'
 
-Expected runtime (measured twice on 2026-12-13 on the 2-core CPU from a fresh copy with an empty
-compilation cache, other jobs running at load 5–7): ``scripts/quickstart.sh`` took 13 min 57 s and 17 min
-24 s wall, setup (pip, warm cache) included — run 2: collect 126 s, train 489 s (4000 steps, 8.5 steps/s),
-export 2 s, evaluate 140 s; the job used ≈ 660 s of CPU time, so ≈ 8–10 min on a quiet machine (an
-estimate). Both runs gave identical results.
-Expected result (64 episodes per controller, seeds 100000–100063): entire-task success policy 56.2 %
-[44.1, 67.7], no-op 0.0 % [0.0, 5.7], expert 100 %; the policy touches the table in every episode and
-reaches the goal in 73 %; final training loss 0.30 (docs/quickstart.md).
+Runtime and result (measured per machine kind, with the load): docs/quickstart.md "Expected output" and the
+README's quick start; runs so far took 7 min 50 s to 17 min 38 s on 2-core CPUs.
 """
 
 from brs_jax.data import DataConfig
