@@ -264,7 +264,7 @@ def view_obs(obs: Mapping[str, jax.Array], view: jax.Array, key: jax.Array) -> d
 
 
 def view_label(name: str, view: str) -> str:
-    """The report name of controller ``name`` under ``view`` (``policy``, ``policy/shuffled``, ...)."""
+    """The report name of controller ``name`` under ``view`` (``policy``, ``policy-shuffled``, ...)."""
     return name if view == NORMAL else f"{name}-{view}"
 
 
@@ -651,16 +651,11 @@ def evaluate(
     if vision_check and POLICY not in controllers:
         raise ValueError("the vision check evaluates the policy: keep 'policy' in the controllers")
     params = None if bundle is None else bundle.params
-    runs = [(name, NORMAL) for name in controllers]
-    if vision_check:
-        runs[controllers.index(POLICY) + 1 : controllers.index(POLICY) + 1] = [
-            (POLICY, SHUFFLED),
-            (POLICY, ZEROED),
-        ]
     results = {}
-    for name, view in runs:
-        ro = evaluator.run(name, params, episodes, seed, view=view, videos=videos, progress=progress)
-        results[ro.controller] = ro
+    for name in controllers:
+        for view in VIEWS if vision_check and name == POLICY else (NORMAL,):
+            ro = evaluator.run(name, params, episodes, seed, view=view, videos=videos, progress=progress)
+            results[ro.controller] = ro
     return results
 
 

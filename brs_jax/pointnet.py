@@ -145,12 +145,6 @@ def preprocess_pointcloud(
     return xyz_n, rgb_n, valid
 
 
-def crop_mask_np(xyz: np.ndarray, xyz_min: np.ndarray, xyz_max: np.ndarray) -> np.ndarray:
-    """Host-side :func:`crop_mask` (the same inclusive float32 comparison) for building training caches."""
-    p = np.asarray(xyz, np.float32)
-    return np.all((p >= np.asarray(xyz_min, np.float32)) & (p <= np.asarray(xyz_max, np.float32)), axis=-1)
-
-
 def normalize_pointcloud_np(
     xyz: np.ndarray, rgb: np.ndarray, mask: np.ndarray, xyz_min: np.ndarray, xyz_max: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

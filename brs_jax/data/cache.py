@@ -115,7 +115,7 @@ def open_or_build(
 ) -> PointCloudCache:
     """The cache of ``refs`` (in this order), built now if no valid one exists in ``cache_dir``."""
     # Lazy: the shared host-side normaliser lives beside the jax ops; only building the cache needs it.
-    from brs_jax.pointnet import crop_mask_np, normalize_pointcloud_np
+    from brs_jax.pointnet import crop_mask, normalize_pointcloud_np
 
     cache_dir = cache_dir or DEFAULT_CACHE_DIR
     os.makedirs(cache_dir, exist_ok=True)
@@ -145,7 +145,7 @@ def open_or_build(
                     if bad.any():
                         t = s + int(np.argwhere(bad)[0, 0])
                         raise DataError(f"{r.name}: {keys.PCD_XYZ!r} has NaN/inf in real points at step {t}")
-                    mask &= crop_mask_np(xyz, xyz_min, xyz_max)
+                    mask &= np.asarray(crop_mask(xyz, xyz_min, xyz_max))  # the policy's crop itself
                     counts[row : row + e - s] = mask.sum(axis=1)
                     xyz_n, rgb_n = normalize_pointcloud_np(xyz, rgb, mask, xyz_min, xyz_max)
                     order = np.argsort(~mask, axis=1, kind="stable")[:, :width, None]  # real points first
