@@ -356,3 +356,34 @@ def test_hook_from_the_config_string_finds_the_task_of_the_data(tmp_path, wipe_d
         plain = tmp_path / "plain.h5"
         write_synthetic_training_file(plain, num_demos=1, lengths=[8], goal_dim=3, pointcloud=False)
         evaluate.make_env_for_data([str(plain)])
+
+
+def test_learning_curve_evaluates_every_kept_checkpoint_and_resumes(tmp_path, wipe_data, evaluator):
+    from brs_jax import learning_curve
+
+    cfg = _experiment(wipe_data)
+    cfg = dataclasses.replace(
+        cfg,
+        train=dataclasses.replace(cfg.train, val_every=2, checkpoint_every=2, keep=5),
+        eval=EvalConfig(),
+    )
+    workdir = tmp_path / "run"
+    train(cfg, workdir)
+    compiles = evaluator.compiles
+    out = tmp_path / "curve"
+    result = learning_curve.learning_curve(
+        workdir, out, episodes=BATCH, batch_size=BATCH, evaluator=evaluator
+    )
+    assert sorted(int(s) for s in result["success"]) == [2, 4]
+    assert [s for s, _ in result["val"]["val/l1"]] == [2, 4]
+    for rep in result["success"].values():
+        assert rep["episodes"] == BATCH and 0.0 <= rep["entire_task"]["rate"] <= 1.0
+    assert json.loads((out / "curve.json").read_text())["success"].keys() == result["success"].keys()
+    assert imageio.imread(out / "curve.png").ndim == 3
+    assert evaluator.compiles == compiles  # every checkpoint ran in the one compiled program
+    # A rerun evaluates nothing again: the reports it returns are the stored ones.
+    (out / "bundles").rename(tmp_path / "moved")
+    again = learning_curve.learning_curve(workdir, out, episodes=BATCH, batch_size=BATCH, evaluator=evaluator)
+    assert again["success"] == result["success"] and not (out / "bundles").exists()
+    with pytest.raises(learning_curve.checkpoint.CheckpointError, match=r"\[3\]"):
+        learning_curve.learning_curve(workdir, out, steps=[3], evaluator=evaluator)
