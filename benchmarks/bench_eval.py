@@ -38,7 +38,8 @@ import numpy as np
 from brs_jax import evaluate, mjx_env, networks
 from brs_jax.checkpoint import Bundle, load_bundle
 from brs_jax.compile_cache import enable_compilation_cache
-from brs_jax.quickstart import DEFAULT_CONFIG, load_job
+from brs_jax.experiment import load_job
+from brs_jax.quickstart import DEFAULT_CONFIG
 
 
 def _steps_per_s(ev: evaluate.Evaluator, name: str, params, repeats: int) -> tuple[float, float]:

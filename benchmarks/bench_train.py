@@ -101,7 +101,7 @@ def main() -> None:
     import jax
 
     from brs_jax import config as config_lib
-    from brs_jax import networks, train
+    from brs_jax import experiment, networks, train
     from brs_jax.compile_cache import enable_compilation_cache
     from brs_jax.data import TrainLoader
     from brs_jax.data.synthetic import SYNTHETIC_TASK, write_synthetic_training_file
@@ -120,7 +120,7 @@ def main() -> None:
         data = Path(tmp) / "syn.h5"
         # 8 episodes × 48 steps: 376 windows, more than one batch of 256; every frame has `points` real points.
         write_synthetic_training_file(data, seed=0, num_demos=8, lengths=[48] * 8, num_points=(points,) * 2)
-        base = train.load_experiment(
+        base = experiment.load_experiment(
             config_path,
             [
                 f"data.paths=('{data}',)",

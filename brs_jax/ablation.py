@@ -55,7 +55,7 @@ CLAIMS = (("wbvima", "no_ar"), ("wbvima", "no_attn"))
 class AblationSpec:
     """What to run: the base experiment, the variants' overrides and the counts."""
 
-    base: Any  # train.ExperimentConfig
+    base: Any  # brs_jax.experiment.ExperimentConfig
     variants: Mapping[str, tuple[str, ...]]
     labels: Mapping[str, str]
     task: str

@@ -6,11 +6,11 @@ inference bundle (``brs_jax.checkpoint.export_bundle``) and evaluates the policy
 no-op baseline and the expert on the same episodes (``brs_jax.evaluate``), ending with a table and
 ``WORKDIR/eval/summary.json`` = ``{"policy": {...}, "noop": {...}, "expert": {...}}``.
 
-What runs comes from an experiment file (default ``configs/quickstart.py``): its ``get_config()`` is the
-training ``ExperimentConfig`` (its ``data.paths`` is set to the collected file) and its ``get_job()`` the
-:class:`JobConfig` (task, number of demonstrations, evaluation episodes and seeds). Overrides are
-``path=value`` as everywhere: ``job.demos=100`` for the job, ``train.num_steps=500`` (any other path) for
-the experiment.
+What runs comes from an experiment file (default ``configs/quickstart.py``, read by
+``brs_jax.experiment.load_job``): its ``get_config()`` is the training ``ExperimentConfig`` (its
+``data.paths`` is set to the collected file) and its ``get_job()`` the ``JobConfig`` (task, number of
+demonstrations, evaluation episodes and seeds). Overrides are ``path=value`` as everywhere: ``job.demos=100``
+for the job, ``train.num_steps=500`` (any other path) for the experiment.
 
 Every stage leaves its output in the workdir and is skipped when a rerun finds it complete (the data file,
 the final checkpoint — an interrupted training resumes — and the bundle), so an interrupted job continues
@@ -34,52 +34,14 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from brs_jax import config as config_lib
 
+if TYPE_CHECKING:  # imported when needed: the experiment classes pull in jax
+    from brs_jax.experiment import ExperimentConfig, JobConfig
+
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quickstart.py"
-JOB_PREFIX = "job."
-
-
-@dataclasses.dataclass(frozen=True)
-class JobConfig:
-    """The job around the training run: what to collect and how to evaluate."""
-
-    task: str = "wipe_table"  # simulated task (brs_jax.mjx_env.TASKS)
-    demos: int = 400  # successful expert demonstrations to collect
-    collect_batch: int = 16  # environments per collection batch
-    collect_seed: int = 0  # first collection episode seed (episode i: seed + i)
-    eval_episodes: int = 64  # episodes per controller
-    eval_batch: int = 32  # environments per evaluation batch
-    eval_seed: int = 100_000  # first evaluation episode seed, far from the collector's
-    videos: int = 2  # episodes per controller rendered to MP4
-    vision_check: bool = False  # also evaluate the policy with shuffled and zeroed clouds (brs_jax.evaluate)
-
-    def __post_init__(self) -> None:
-        for name in ("demos", "collect_batch", "eval_episodes", "eval_batch"):
-            if getattr(self, name) < 1:
-                raise config_lib.ConfigError(f"job.{name} must be >= 1, got {getattr(self, name)}")
-        if self.videos < 0:
-            raise config_lib.ConfigError(f"job.videos must be >= 0, got {self.videos}")
-
-
-def load_job(path: str | Path, overrides: Sequence[str] = ()) -> tuple[JobConfig, Any]:
-    """``(get_job(), get_config())`` of an experiment file, ``job.*`` overrides applied to the first and the
-    others to the second. A file without ``get_job`` gets the default :class:`JobConfig`."""
-    from brs_jax.train import load_experiment
-
-    path = Path(path)
-    job_over = [o[len(JOB_PREFIX) :] for o in overrides if o.startswith(JOB_PREFIX)]
-    exp_over = [o for o in overrides if not o.startswith(JOB_PREFIX)]
-    experiment = load_experiment(path, exp_over)
-    module = config_lib.import_config_module(path)  # load_experiment checked that it imports
-    job = module.get_job() if hasattr(module, "get_job") else JobConfig()
-    if not isinstance(job, JobConfig):
-        raise config_lib.ConfigError(
-            f"{path}: get_job() must return a brs_jax.quickstart.JobConfig, got {type(job).__name__}"
-        )
-    return config_lib.apply_overrides(job, job_over), experiment
 
 
 class _StageClock:
@@ -121,7 +83,9 @@ def _train_complete(train_dir: Path, num_steps: int) -> bool:
         store.close()
 
 
-def run(workdir: str | Path, job: JobConfig, experiment: Any, *, progress: bool = True) -> dict[str, Any]:
+def run(
+    workdir: str | Path, job: JobConfig, experiment: ExperimentConfig, *, progress: bool = True
+) -> dict[str, Any]:
     """Collect → train → export → evaluate in ``workdir``; returns the evaluation reports by controller."""
     from brs_jax import eval_stats, evaluate, mjx_env
     from brs_jax.checkpoint import export_bundle, load_bundle
@@ -254,6 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from absl import logging as absl_logging
 
     from brs_jax.compile_cache import enable_compilation_cache
+    from brs_jax.experiment import load_job
 
     absl_logging.set_verbosity(absl_logging.ERROR)
     try:
@@ -281,8 +246,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # The importable module's main, not this __main__ copy: experiment files import brs_jax.quickstart, and
-    # their JobConfig must be the class load_job checks against.
-    from brs_jax.quickstart import main as module_main
-
-    sys.exit(module_main())
+    sys.exit(main())

@@ -1,5 +1,6 @@
-"""Training WB-VIMA: the experiment config, the pure train step, data-parallel sharding, validation and the
-loop behind ``python -m brs_jax.train --config configs/X.py --workdir DIR [path=value ...]``.
+"""Training WB-VIMA: the pure train step, data-parallel sharding, validation and the loop behind
+``python -m brs_jax.train --config configs/X.py --workdir DIR [path=value ...]`` (the experiment config it
+trains is ``brs_jax.experiment.ExperimentConfig``).
 
 The optimisation is the released code's (``wbvima_spec.md`` d): the DDPM noise-prediction loss of
 ``diffusion.loss``, gradients clipped to global norm 1 with torch's ``1/(‖g‖ + 1e-6)`` factor, AdamW with
@@ -46,7 +47,8 @@ from brs_jax.checkpoint import (
     CheckpointStore,
     abstract_tree,
 )
-from brs_jax.data import DataConfig, DataError, TrainLoader
+from brs_jax.data import DataError, TrainLoader
+from brs_jax.experiment import ExperimentConfig, TrainConfig, load_experiment
 from brs_jax.metrics import MetricsWriter, write_config
 from brs_jax.normalize import NormStats, NormStatsError
 
@@ -55,78 +57,7 @@ DATA_AXIS = "data"
 _INIT_STREAM, _TRAIN_STREAM, _VAL_STREAM = 0, 1, 2
 
 
-# --- configuration -------------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation and run control. Defaults are the released code's (``wbvima_spec.md`` d)."""
-
-    num_steps: int = 300_000  # optimizer steps of the whole run
-    batch_size: int = 256  # global batch, split over all devices of all processes
-    lr: float = 7e-4
-    lr_min: float = 5e-6  # the warm-up's start and the cosine's floor (lr_cosine_min)
-    warmup_steps: int = 1000  # linear, np.linspace(lr_min/lr, 1, warmup_steps)
-    cosine_steps: int = 300_000  # the cosine ends here (warm-up included), then lr stays at lr_min
-    weight_decay: float = 0.1  # decoupled (AdamW), only where networks.weight_decay_mask is True
-    betas: tuple[float, float] = (0.9, 0.999)
-    eps: float = 1e-8
-    grad_clip: float = 1.0  # global L2 norm; 0 turns clipping off
-    ema: bool = False  # keep an exponential moving average of the weights (exported by default)
-    ema_decay: float = 0.999
-    seed: int = 0  # parameter init, diffusion noise, dropout (the loader has its own data.seed)
-    log_every: int = 10  # train metrics to TensorBoard/CSV every this many steps
-    val_every: int = 1000  # validation loss and sampled-action L1 every this many steps; 0 = never
-    val_batches: int = 0  # validation batches per validation; 0 = the whole validation split
-    checkpoint_every: int = 1000  # also saved: every validation step, the last step, on Ctrl-C
-    keep: int = 3  # latest checkpoints kept
-    keep_best: int = 1  # checkpoints with the lowest val/l1 kept in addition
-    async_checkpoint: bool = True  # write checkpoints in the background
-
-    def __post_init__(self) -> None:
-        positive = ("batch_size", "lr", "lr_min", "log_every", "checkpoint_every", "keep")
-        bad = [f"{k}={getattr(self, k)}" for k in positive if not getattr(self, k) > 0]
-        bad += [
-            f"{k}={getattr(self, k)}"
-            for k in ("num_steps", "warmup_steps", "val_every", "val_batches", "keep_best", "grad_clip")
-            if getattr(self, k) < 0
-        ]
-        if bad:
-            raise config_lib.ConfigError(
-                f"train: {', '.join(bad)} out of range (batch_size, lr, lr_min, log_every, checkpoint_every "
-                "and keep must be > 0; the other counts >= 0)"
-            )
-        if self.cosine_steps <= self.warmup_steps:
-            raise config_lib.ConfigError(
-                f"train.cosine_steps ({self.cosine_steps}) must exceed train.warmup_steps ({self.warmup_steps}): "
-                "it counts the warm-up too"
-            )
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise config_lib.ConfigError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
-
-
-@dataclasses.dataclass(frozen=True)
-class EvalConfig:
-    """Evaluation callbacks (e.g. simulated rollouts) run on the current inference bundle every ``every``
-    steps. Each entry of ``hooks`` is ``"package.module:factory"`` with ``factory(ExperimentConfig, workdir)
-    -> EvalHook``; the metrics a hook returns are logged as ``eval/<name>``."""
-
-    every: int = 0  # 0 = never
-    hooks: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        if self.every < 0:
-            raise config_lib.ConfigError(f"eval.every must be >= 0, got {self.every}")
-
-
-@dataclasses.dataclass(frozen=True)
-class ExperimentConfig:
-    """One training run: what model, on what data, trained how."""
-
-    model: networks.ModelConfig = dataclasses.field(default_factory=networks.ModelConfig)
-    data: DataConfig = dataclasses.field(default_factory=DataConfig)
-    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
-    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
-
-
+# --- resume rules and evaluation hooks -----------------------------------------------------------------
 # Fields that may change when a run is resumed: they steer logging, saving and evaluation, not the
 # parameters' trajectory. Anything else differing from the checkpoint's config refuses the resume.
 RESUMABLE_FIELDS = frozenset(
@@ -149,16 +80,6 @@ RESUMABLE_FIELDS = frozenset(
 
 # An evaluation callback: (step, inference bundle) -> scalar metrics.
 EvalHook = Callable[[int, Bundle], Mapping[str, float]]
-
-
-def load_experiment(path: str | Path, overrides: Sequence[str] = ()) -> ExperimentConfig:
-    """``get_config()`` of an experiment file with ``path=value`` overrides applied."""
-    cfg = config_lib.load_config_file(path)
-    if not isinstance(cfg, ExperimentConfig):
-        raise config_lib.ConfigError(
-            f"{path}: get_config() must return a brs_jax.train.ExperimentConfig, got {type(cfg).__name__}"
-        )
-    return config_lib.apply_overrides(cfg, overrides)
 
 
 def resume_conflicts(saved: Mapping[str, Any], current: ExperimentConfig) -> list[str]:
@@ -722,8 +643,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run the importable module's main, not this __main__ copy: experiment files import brs_jax.train, and
-    # their ExperimentConfig must be the class the trainer checks against.
-    from brs_jax.train import main as module_main
-
-    sys.exit(module_main())
+    sys.exit(main())

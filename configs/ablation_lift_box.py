@@ -30,7 +30,7 @@ import types
 from pathlib import Path
 
 from brs_jax import config as config_lib
-from brs_jax.train import ExperimentConfig
+from brs_jax.experiment import ExperimentConfig
 
 _RECIPE = config_lib.import_config_module(Path(__file__).with_name("lift_box_pointcloud_cpu.py"))
 

@@ -45,8 +45,8 @@ from __future__ import annotations
 import types
 
 from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 TASK = "wipe_table"
 DEMOS = 400  # expert demonstrations, collected once (episodes 0 … DEMOS − 1) and shared by every run

@@ -23,7 +23,10 @@ compares all four variants on the simulated ``wipe_table`` task (docs/ablation.m
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
+from brs_jax.config import load_config_file
+from brs_jax.experiment import ExperimentConfig
 from brs_jax.networks import ModelConfig
 
 
@@ -32,11 +35,7 @@ def model_config() -> ModelConfig:
     return ModelConfig(action_decoding="flat", obs_fusion="concat_mlp", use_color=False)
 
 
-def get_config():  # -> ExperimentConfig; imported inside so that model-only users do not load the trainer
+def get_config() -> ExperimentConfig:
     """The released training recipe (``configs/wbvima.py``) around :func:`model_config`; ``data.paths``
     must be given on the command line."""
-    from pathlib import Path
-
-    from brs_jax.config import load_config_file
-
     return dataclasses.replace(load_config_file(Path(__file__).with_name("wbvima.py")), model=model_config())

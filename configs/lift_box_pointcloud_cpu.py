@@ -17,9 +17,8 @@ Training alone, on a file from ``python -m brs_jax.sim.collect --task lift_box``
 """
 
 from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, JobConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.quickstart import JobConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 NUM_POINTS = 512  # = the simulated sensor's output (LiftBoxConfig.pointcloud.num_points): no second subsample
 NUM_STEPS = 6000

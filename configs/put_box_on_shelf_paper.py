@@ -21,9 +21,8 @@ Expected result: not measured.
 """
 
 from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, JobConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.quickstart import JobConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:

@@ -14,9 +14,8 @@ README's quick start; runs so far took 7 min 50 s to 17 min 38 s on 2-core CPUs.
 """
 
 from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, JobConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.quickstart import JobConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:

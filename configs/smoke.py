@@ -16,8 +16,8 @@ the weights), checkpoints 2 and 4 in WORKDIR/checkpoints.
 
 from brs_jax.data import DataConfig
 from brs_jax.data.synthetic import SYNTHETIC_TASK
+from brs_jax.experiment import ExperimentConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 NUM_POINTS = 64
 

@@ -17,8 +17,8 @@ checkpoints 500, 750, 1000 kept.
 
 from brs_jax.data import DataConfig
 from brs_jax.data.synthetic import SYNTHETIC_TASK
+from brs_jax.experiment import ExperimentConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 NUM_POINTS = 512
 

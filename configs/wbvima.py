@@ -18,8 +18,8 @@ Two sources disagree on a few numbers, and brs-jax keeps both:
   16 DDIM steps) agrees with the code.
 
 Any field is reachable from the command line as ``model.<field>=value`` (``brs_jax.config``), e.g.
-``model.unet_kernel_size=2``. The experiment config (``get_config()``, wrapping this model config with the
-data and training settings) is added by the training code.
+``model.unet_kernel_size=2``. ``get_config()`` wraps this model config with the data and training settings
+into the experiment config.
 
 Training (``get_config()``, the released recipe: batch 256, 300k steps)::
 
@@ -37,6 +37,8 @@ from __future__ import annotations
 import dataclasses
 import types
 
+from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, TrainConfig
 from brs_jax.networks import ModelConfig
 
 # The paper's appendix values that differ from the released code (field → paper value).
@@ -66,11 +68,8 @@ def paper_model_config() -> ModelConfig:
     return dataclasses.replace(model_config(), **buildable)
 
 
-def get_config():  # -> ExperimentConfig; imported inside so that model-only users do not load the trainer
+def get_config() -> ExperimentConfig:
     """The released code's training recipe around :func:`model_config` (``wbvima_spec.md`` d): batch 256,
     AdamW lr 7e-4 / wd 0.1 on the GPT matrices, 1000 warm-up steps from 5e-6, cosine to 5e-6 at 300k steps,
     clip 1.0, no EMA; data split 90/10 by episode. ``data.paths`` must be given on the command line."""
-    from brs_jax.data import DataConfig
-    from brs_jax.train import ExperimentConfig, TrainConfig
-
     return ExperimentConfig(model=model_config(), data=DataConfig(), train=TrainConfig())

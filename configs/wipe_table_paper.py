@@ -19,9 +19,8 @@ already reaches 56 % entire-task success on the same task (docs/quickstart.md).
 """
 
 from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, JobConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.quickstart import JobConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:

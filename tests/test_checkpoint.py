@@ -116,7 +116,7 @@ def test_bundle_rejects_other_versions_and_non_bundles(tmp_path, rng):
 def _fake_run(workdir, rng, *, ema):
     """A workdir as the trainer leaves it (toy arrays; the real config and stats as JSON items)."""
     from brs_jax import config as config_lib
-    from brs_jax.train import load_experiment
+    from brs_jax.experiment import load_experiment
 
     cfg = load_experiment(Path(__file__).resolve().parents[1] / "configs" / "smoke.py")
     stats = NormStats.reference(REFERENCE_TASKS["clean_the_toilet"], source="test")

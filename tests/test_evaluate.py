@@ -25,9 +25,10 @@ from brs_jax import eval_stats, evaluate, layout, mjx_env, networks
 from brs_jax.checkpoint import Bundle
 from brs_jax.data import DataConfig
 from brs_jax.data.synthetic import write_synthetic_training_file
+from brs_jax.experiment import EvalConfig, ExperimentConfig, TrainConfig
 from brs_jax.metrics import read_csv
 from brs_jax.policy import ActionChunk, PolicyCore
-from brs_jax.train import EvalConfig, ExperimentConfig, TrainConfig, load_hooks, train
+from brs_jax.train import load_hooks, train
 from tests.fixtures.small_model import TINY_GOAL
 
 BATCH, STEPS = 2, 12

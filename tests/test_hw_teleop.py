@@ -188,8 +188,9 @@ def test_the_recorded_episode_trains(teleop_session, tmp_path):
     import dataclasses
 
     from brs_jax.data import DataConfig
+    from brs_jax.experiment import ExperimentConfig, TrainConfig
     from brs_jax.metrics import CSV_NAME, read_csv
-    from brs_jax.train import ExperimentConfig, TrainConfig, train
+    from brs_jax.train import train
     from tests.fixtures.small_model import SMALL
 
     path = teleop_session["training_file"]

@@ -12,13 +12,13 @@ from pathlib import Path
 import pytest
 
 from brs_jax import config as config_lib
-from brs_jax import mjx_env, quickstart
+from brs_jax import experiment, mjx_env, quickstart
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quickstart.py"
 
 
 def test_the_shipped_job_is_a_wipe_table_run_evaluated_away_from_the_demonstration_seeds():
-    job, exp = quickstart.load_job(CONFIG)
+    job, exp = experiment.load_job(CONFIG)
     assert job.task in mjx_env.TASKS
     assert exp.model.obs_modality == "goal"  # wipe_table is state-based
     # Demonstrations use seeds collect_seed …; evaluation episodes must not be among them (at most twice
@@ -27,18 +27,18 @@ def test_the_shipped_job_is_a_wipe_table_run_evaluated_away_from_the_demonstrati
 
 
 def test_overrides_reach_the_job_and_the_experiment(tmp_path):
-    job, exp = quickstart.load_job(CONFIG, ["job.demos=7", "train.num_steps=11", "job.eval_seed=5"])
+    job, exp = experiment.load_job(CONFIG, ["job.demos=7", "train.num_steps=11", "job.eval_seed=5"])
     assert (job.demos, job.eval_seed, exp.train.num_steps) == (7, 5, 11)
     with pytest.raises(config_lib.ConfigError, match="demos"):
-        quickstart.load_job(CONFIG, ["job.demos=0"])
+        experiment.load_job(CONFIG, ["job.demos=0"])
     with pytest.raises(config_lib.ConfigError, match="eval_episodes"):
-        quickstart.load_job(CONFIG, ["job.eval_episode=3"])  # unknown field: the valid ones are listed
+        experiment.load_job(CONFIG, ["job.eval_episode=3"])  # unknown field: the valid ones are listed
 
 
 def test_a_file_without_get_job_gets_the_default_job(tmp_path):
     smoke = Path(__file__).resolve().parents[1] / "configs" / "smoke.py"
-    job, _ = quickstart.load_job(smoke)
-    assert job == quickstart.JobConfig()
+    job, _ = experiment.load_job(smoke)
+    assert job == experiment.JobConfig()
 
 
 def test_cli_prints_the_resolved_config_and_rejects_bad_overrides(capsys, tmp_path):

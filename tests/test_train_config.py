@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from brs_jax import config as config_lib
-from brs_jax.train import ExperimentConfig, TrainConfig, load_experiment, resume_conflicts
+from brs_jax.experiment import ExperimentConfig, TrainConfig, load_experiment
+from brs_jax.train import resume_conflicts
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -18,6 +21,18 @@ def test_config_files_load_and_round_trip_through_json(name):
     cfg = load_experiment(CONFIGS / f"{name}.py")
     assert isinstance(cfg, ExperimentConfig) and hash(cfg)
     assert config_lib.from_dict(ExperimentConfig, config_lib.to_dict(cfg)) == cfg
+
+
+def test_config_files_import_neither_the_trainer_nor_a_command_line_module():
+    """Config files build brs_jax.experiment's classes; importing brs_jax.train or brs_jax.quickstart from
+    one would make ``python -m`` of that module check against a second copy of the classes."""
+    script = (
+        "import sys; from pathlib import Path; from brs_jax.experiment import load_job\n"
+        f"for p in sorted(Path({str(CONFIGS)!r}).glob('*.py')): load_job(p)\n"
+        "print(sorted(m for m in ('brs_jax.train', 'brs_jax.quickstart', 'brs_jax.ablation') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
 def test_wbvima_is_the_reference_recipe():

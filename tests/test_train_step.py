@@ -9,8 +9,8 @@ import numpy as np
 import optax
 import pytest
 
+from brs_jax.experiment import TrainConfig
 from brs_jax.train import (
-    TrainConfig,
     TrainState,
     jit_train_step,
     lr_schedule,

@@ -15,8 +15,8 @@ import pytest
 from brs_jax import ablation, layout, mjx_env
 from brs_jax import config as config_lib
 from brs_jax.data.synthetic import write_synthetic_training_file
+from brs_jax.experiment import load_job
 from brs_jax.metrics import read_csv
-from brs_jax.quickstart import load_job
 from brs_jax.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
