@@ -354,8 +354,8 @@ class Runner:
     def run(self, variant: str, seed: int) -> dict[str, Any]:
         """Train (or resume) and evaluate one run; writes and returns its ``result.json``."""
         from brs_jax import evaluate, networks
+        from brs_jax.atomic import write_text_atomic
         from brs_jax.checkpoint import Bundle, CheckpointStore, checkpoint_dir, save_bundle
-        from brs_jax.metrics import write_text_atomic
         from brs_jax.train import train
 
         cfg = self.spec.run_config(variant, seed, self.data_paths)
@@ -412,7 +412,7 @@ class Runner:
     def references(self) -> dict[str, Any]:
         """The expert and the no-op controller on the same episodes (``OUT/references.json``, cached)."""
         from brs_jax import evaluate
-        from brs_jax.metrics import write_text_atomic
+        from brs_jax.atomic import write_text_atomic
 
         path = self.out / "references.json"
         if path.is_file():
@@ -430,7 +430,7 @@ def write_report(spec: AblationSpec, out: str | Path, references: Mapping[str, A
     """``OUT/results.json``, ``OUT/table.md`` and ``OUT/ablation.png`` from the finished runs (and
     ``OUT/speed.json`` where ``--measure-speed`` wrote it)."""
     from brs_jax import config as config_lib
-    from brs_jax.metrics import write_text_atomic
+    from brs_jax.atomic import write_text_atomic
 
     out = Path(out)
     runs = read_results(out, spec)
@@ -562,7 +562,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     spec = dataclasses.replace(spec, **changes)
     variants = args.variants.split(",") if args.variants else None
     if args.measure_speed:
-        from brs_jax.metrics import write_text_atomic
+        from brs_jax.atomic import write_text_atomic
 
         Path(args.out).mkdir(parents=True, exist_ok=True)
         speed = measure_speed(spec)

@@ -25,7 +25,6 @@ import dataclasses
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from brs_jax.atomic import atomic_path
 from brs_jax.networks import ModelConfig, Params, param_shapes, param_specs
 
 LIGHTNING_PREFIX = "policy."
@@ -448,10 +448,7 @@ def _numeric(path: Path, state_dict: dict[str, np.ndarray]) -> dict[str, np.ndar
 def save_state_dict(path: str | os.PathLike, state_dict: Mapping[str, np.ndarray]) -> None:
     """Write a state dict atomically: ``.npz``, or ``.pth`` (torch tensors; needs torch)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         if path.suffix == ".npz":
             with open(tmp, "wb") as f:
                 np.savez(f, **{k: np.asarray(v) for k, v in state_dict.items()})
@@ -460,10 +457,6 @@ def save_state_dict(path: str | os.PathLike, state_dict: Mapping[str, np.ndarray
             torch.save({k: torch.from_numpy(np.array(v)) for k, v in state_dict.items()}, tmp)
         else:
             raise ConvertError(f"{path}: unknown state-dict format {path.suffix!r}; use .npz, .pth or .pt")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 # --- command line --------------------------------------------------------------------------------------

@@ -591,7 +591,7 @@ def write_outputs(
 ) -> dict[str, Any]:
     """``OUT/summary.json`` ({controller: report}), ``OUT/success.png`` and the videos of every controller's
     recorded episodes (``OUT/videos/<controller>_seed<S>_<success|failure>.mp4``); returns the reports."""
-    from brs_jax.metrics import write_text_atomic
+    from brs_jax.atomic import write_text_atomic
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from brs_jax.atomic import atomic_path
+
 
 def pyplot() -> Any:
     """``matplotlib.pyplot`` on the Agg backend (imported lazily: most of brs-jax never plots)."""
@@ -19,17 +21,11 @@ def pyplot() -> Any:
 
 
 def save_figure(fig: Any, path: str | os.PathLike, *, dpi: float = 100, tight: bool = True) -> Path:
-    """Write ``fig`` as a PNG to ``path`` (parents created) through a temp file and a rename, then close it."""
-    from brs_jax.data.h5io import temp_path_beside
-
+    """Write ``fig`` as a PNG to ``path`` (parents created) atomically (``brs_jax.atomic``), then close it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path_beside(str(path))
     try:
-        fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight" if tight else None)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight" if tight else None)
     finally:
         pyplot().close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

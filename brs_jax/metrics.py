@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -20,19 +18,11 @@ from typing import Any
 import tqdm
 
 from brs_jax import config as config_lib
+from brs_jax.atomic import write_text_atomic
 
 CSV_NAME = "metrics.csv"
 CSV_HEADER = ("step", "wall_time", "name", "value")
 CONFIG_NAME = "config.json"
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write a small text file via temp file + rename, so a crash never leaves half a file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def write_config(workdir: str | Path, cfg: Any) -> Path:

@@ -24,6 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.atomic import write_text_atomic
 
 FORMAT_VERSION = 1
 # An unclipped min-max input is clamped to [low - MAX_SPANS·span, high + MAX_SPANS·span] before scaling:
@@ -247,15 +248,8 @@ class NormStats:
         return cls.from_dict(d, where)
 
     def save(self, path: str) -> None:
-        """Atomic write (temp file + rename), so a crash never leaves half a file."""
-        import os
-        import tempfile
-
-        directory = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".norm_stats.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            f.write(self.to_json())
-        os.replace(tmp, path)
+        """Atomic write (``brs_jax.atomic``), so a crash never leaves half a file."""
+        write_text_atomic(path, self.to_json())
 
     @classmethod
     def load(cls, path: str) -> NormStats:

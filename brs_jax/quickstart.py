@@ -88,8 +88,8 @@ def run(
 ) -> dict[str, Any]:
     """Collect → train → export → evaluate in ``workdir``; returns the evaluation reports by controller."""
     from brs_jax import eval_stats, evaluate, mjx_env
+    from brs_jax.atomic import write_text_atomic
     from brs_jax.checkpoint import export_bundle, load_bundle
-    from brs_jax.metrics import write_text_atomic
     from brs_jax.sim import collect
     from brs_jax.train import train
 

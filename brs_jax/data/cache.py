@@ -27,8 +27,9 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
+from brs_jax.atomic import temp_path_beside
 from brs_jax.data import keys
-from brs_jax.data.h5io import DataError, EpisodeRef, open_group, temp_path_beside
+from brs_jax.data.h5io import DataError, EpisodeRef, open_group
 
 CACHE_VERSION = 2  # 2: points outside the task's box are dropped
 _CHUNK_FRAMES = 256

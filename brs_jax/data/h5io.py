@@ -13,13 +13,13 @@ import dataclasses
 import datetime
 import os
 import re
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import h5py
 import numpy as np
 
+from brs_jax.atomic import atomic_path
 from brs_jax.data import keys
 
 Episode = dict[str, np.ndarray]
@@ -94,40 +94,13 @@ class EpisodeRef:
 
 
 # --- writing ------------------------------------------------------------------------------------------
-def temp_path_beside(path: str) -> str:
-    """A new, empty temp file in the directory of ``path`` (same file system, so ``os.replace`` is atomic),
-    readable by others like a normally created file (mkstemp would make it 0600)."""
-    fd, tmp = tempfile.mkstemp(
-        dir=os.path.dirname(os.path.abspath(path)), prefix=f".{os.path.basename(path)}.", suffix=".tmp"
-    )
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    return tmp
-
-
 @contextlib.contextmanager
 def atomic_h5(path: str | os.PathLike) -> Iterator[h5py.File]:
-    """An ``h5py.File`` opened on a temp file beside ``path``; on success it is fsynced and renamed onto ``path``,
-    so readers (and a crash) only ever see the old file or the complete new one."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    tmp = temp_path_beside(path)
-    try:
-        with h5py.File(tmp, "w") as f:
-            yield f
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    """An ``h5py.File`` opened on a temp file beside ``path`` and renamed onto it when the block ends
+    (``brs_jax.atomic.atomic_path``), so readers (and a crash) only ever see the old file or the complete new
+    one."""
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        yield f
 
 
 def _check_episode(episode: Mapping[str, Any], where: str) -> None:

@@ -16,11 +16,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 import threading
 import time
 from collections.abc import Iterable, Mapping
 from typing import Any
+
+from brs_jax.atomic import atomic_open
 
 VENDOR_ID = 0x057E
 PRODUCT_ID = {"left": 0x2006, "right": 0x2007}
@@ -149,17 +150,13 @@ class StickCalibration:
 
     def save(self, path: str) -> None:
         """Atomic (temp file + rename); YAML for ``.yaml``/``.yml``, JSON otherwise."""
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".joycon_calibration.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_open(path) as f:
             if path.endswith((".yaml", ".yml")):
                 import yaml
 
                 yaml.safe_dump(self.to_dict(), f)
             else:
                 json.dump(self.to_dict(), f, indent=1)
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: str) -> StickCalibration:

@@ -26,8 +26,6 @@ import dataclasses
 import datetime
 import json
 import math
-import os
-import tempfile
 import threading
 from collections.abc import Callable, Mapping
 from typing import Literal, TypeVar
@@ -35,6 +33,7 @@ from typing import Literal, TypeVar
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.atomic import atomic_open
 from brs_jax.hw import dynamixel as dxl
 from brs_jax.hw.looping import PeriodicThread, ThreadOwner
 
@@ -177,12 +176,8 @@ class JoyLoCalibration:
             "created": self.created,
             "zero_ticks": {str(k): int(v) for k, v in sorted(self.zero_ticks.items())},
         }
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".joylo_calibration.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_open(path) as f:
             json.dump(doc, f, indent=1)
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: str) -> JoyLoCalibration:
