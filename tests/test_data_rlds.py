@@ -120,3 +120,27 @@ def test_export_and_read_without_tensorflow(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     steps = sum(len(e["action/torso"]) for e in (read_episode(r) for r in list_episodes(src)))
     assert res.stdout.strip().splitlines()[-1] == f"steps {steps} False"
+
+
+def test_without_the_rlds_extra_the_export_says_what_to_install(tmp_path):
+    """tensorflow-datasets is the optional extra [rlds]: without it the module and the CLI name the install."""
+    src = tmp_path / "s.hdf5"
+    synthetic.write_synthetic_training_file(src, seed=1, num_demos=1, num_points=(2, 5))
+    script = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["tensorflow_datasets"] = None  # as if not installed
+        from brs_jax.data import cli
+        try:
+            import brs_jax.data.rlds
+        except ModuleNotFoundError as e:
+            print("module:", e.name, e)
+        sys.exit(cli.main(["convert", {str(src)!r}, "--to", "tfds", "--out", {str(tmp_path / "t")!r}]))
+        """
+    )
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    hint = 'pip install "brs-jax[rlds]"'
+    assert res.returncode == 2, res.stderr[-3000:]
+    assert res.stdout.startswith("module: tensorflow_datasets ") and hint in res.stdout
+    assert res.stderr.startswith("error: ") and hint in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "t").exists()

@@ -148,8 +148,13 @@ def cmd_convert(args: argparse.Namespace) -> int:
         )
         print(f"wrote {args.out}: {n} episode(s)")
     else:
-        from brs_jax.data.rlds import export_rlds
-
+        try:
+            from brs_jax.data.rlds import export_rlds
+        except ModuleNotFoundError as e:
+            if e.name != "tensorflow_datasets":
+                raise
+            print(f"error: {e}", file=sys.stderr)  # the optional extra is missing; the message says which
+            return 2
         target = export_rlds(files, args.out, overwrite=args.overwrite)
         print(f"wrote {target}")
     return 0

@@ -11,6 +11,9 @@ so an episode is a contiguous run of records.
 
 tfds keeps a split in memory up to 1 GB and spills larger ones through TensorFlow's file API, which fails
 without TensorFlow; the builder raises that limit for its own run (after checking that the split fits in RAM).
+
+tensorflow-datasets is an optional extra (``pip install "brs-jax[rlds]"``); without it importing this module
+raises a ``ModuleNotFoundError`` that says so.
 """
 
 from __future__ import annotations
@@ -23,7 +26,6 @@ from typing import Any
 
 import h5py
 import numpy as np
-import tensorflow_datasets as tfds
 from etils import epath
 
 from brs_jax.data.h5io import (
@@ -36,6 +38,17 @@ from brs_jax.data.h5io import (
     read_attrs,
 )
 from brs_jax.data.verify import raise_on_errors, verify_files
+
+TFDS_MODULE = "tensorflow_datasets"
+try:
+    import tensorflow_datasets as tfds
+except ModuleNotFoundError as e:
+    if e.name != TFDS_MODULE:  # tfds is there but broken: its own error says more
+        raise
+    raise ModuleNotFoundError(
+        'the TFDS/RLDS export (brs_jax.data.rlds) needs tensorflow-datasets: pip install "brs-jax[rlds]"',
+        name=TFDS_MODULE,
+    ) from e
 
 RLDS_FORMAT = "brs_jax.rlds"
 RLDS_FORMAT_VERSION = 1
