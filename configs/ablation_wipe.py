@@ -36,8 +36,8 @@ Expected runtime (measured 2026-12-13 on the 2-core CPU at load 4–8 from other
 20 runs (demos reused; collecting them takes ≈ 2 min more); on a quiet machine the 20 trainings alone are
 ≈ 17 min (back-to-back train steps at batch 32: WB-VIMA 49 ms, no_attn 23, no_ar 19, dp3 13), plus one
 evaluator compile per variant (≈ 1–2.5 min each, cached on disk afterwards) and ≈ 15 s per 100 rollouts.
-Expected result (that run, success over 100 episodes, mean ± std over the 5 seeds): WB-VIMA 14.4 ± 2.3 %,
-no_attn 11.2 ± 3.3 %, no_ar 1.6 ± 1.1 %, dp3 1.2 ± 0.8 %; expert 100 %, no-op 0 % (docs/ablation.md).
+Expected result (success of every variant over 100 episodes, mean ± std over the 5 seeds, the paper's claims
+checked): docs/ablation.md "Results".
 """
 
 from __future__ import annotations

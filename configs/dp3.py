@@ -17,7 +17,7 @@ Expected runtime on the 2-core CPU: an estimate, not a run. The released recipe 
 DP3 decodes only the newest observation step with one UNet and runs no transformer, so a step costs less
 than WB-VIMA's (``benchmarks/bench_train.py``: 9.0–11.8 s per WB-VIMA step at batch 256 with 4096 points),
 still weeks for the full schedule here. Expected result: not measured at this scale; ``configs/ablation_wipe.py``
-compares all four variants on the simulated ``wipe_table`` task (docs/ablation.md).
+compares all four variants on the simulated ``wipe_table`` task (docs/ablation.md "Results").
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ point cloud shows, squat, squeeze it between both grippers, stand up with it; do
 The released model's structure at a width the 2-core CPU trains in minutes: the PointNet on the colored
 egocentric cloud (512 points, hidden width 64), proprioception MLP, the causal transformer with readout
 tokens, autoregressive whole-body UNet heads (one level, width 64), DDIM 16 at inference. How these numbers
-were chosen, the runtime and the result: docs/visuomotor.md.
+were chosen: docs/visuomotor.md "How the recipe was found".
 
 Command (collect → train → export → evaluate, with the vision check; resumable, rerun to continue)::
 
@@ -14,6 +14,9 @@ Training alone, on a file from ``python -m brs_jax.sim.collect --task lift_box``
 
     python -m brs_jax.train --config configs/lift_box_pointcloud_cpu.py --workdir runs/lb_train \\
         data.paths='("data/lift_box.h5",)'
+
+Runtime: ≈ 32 min for the whole job on the 2-core CPU (measured 2026-12-17; each stage and its load:
+docs/visuomotor.md "The recipe"). Result (entire-task success, the vision check): docs/visuomotor.md "Result".
 """
 
 from brs_jax.data import DataConfig

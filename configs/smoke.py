@@ -9,9 +9,7 @@ Command (any BRS training file works; synthetic data for a first try)::
 
 Expected runtime on the 2-core CPU (measured 2026-12-13, load 3.5-5 from other jobs): 46 s with a cold
 compilation cache, 10 s once the train and validation programs are cached.
-Expected result (measured, synthetic data above): train/loss 196, 203, 193, 182 at steps 1-4 (a fresh
-network is near 8·21 = 168), val/l1 149.2 at steps 2 and 4 (the warm-up's first learning rates barely move
-the weights), checkpoints 2 and 4 in WORKDIR/checkpoints.
+Expected result (losses, val/l1, checkpoints on the synthetic data above): docs/training.md "Measured runs of the small configs".
 """
 
 from brs_jax.data import DataConfig

@@ -10,9 +10,7 @@ Command (synthetic BRS data; any BRS training file works the same way)::
 Expected runtime (measured twice on the 2-core CPU, 2026-12-13, cold compilation cache, other jobs running at
 load 4-6): 211 s and 337 s wall, 158 s and 147 s of CPU time (so ≈ 2.5 min on a quiet machine), 1.3 GB peak
 memory.
-Expected result (measured, the synthetic data above, both runs alike): train/loss 185 at step 10 → 42 at
-step 1000; val/l1 105 (step 250) → 95 → 89 → 88 (step 1000), val/diffusion_loss 75 → 53 → 50 → 50;
-checkpoints 500, 750, 1000 kept.
+Expected result (losses, val/l1, checkpoints on the synthetic data above): docs/training.md "Measured runs of the small configs".
 """
 
 from brs_jax.data import DataConfig

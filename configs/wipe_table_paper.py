@@ -14,8 +14,8 @@ Expected runtime — an estimate, no full run was made:
   2026-12-13, load ≈ 6, so 300k steps ≈ 124–131 h); evaluation ≈ 5 min (3 × 100 episodes).
 * one GPU: not measured (no GPU was available to this task).
 
-Expected result: not measured. The quick-start recipe (a smaller model, 400 demonstrations, 4000 steps)
-already reaches 56 % entire-task success on the same task (docs/quickstart.md).
+Expected result: not measured. What the quick-start recipe (a smaller model, 400 demonstrations, 4000 steps)
+reaches on the same task: docs/quickstart.md "Expected output".
 """
 
 from brs_jax.data import DataConfig
