@@ -17,13 +17,16 @@ Expected runtime on the 2-core CPU: an estimate, not a run. The released recipe 
 DP3 decodes only the newest observation step with one UNet and runs no transformer, so a step costs less
 than WB-VIMA's (``benchmarks/bench_train.py``: 9.0–11.8 s per WB-VIMA step at batch 256 with 4096 points),
 still weeks for the full schedule here. Expected result: not measured at this scale; ``configs/ablation_wipe.py``
-compares all four variants on the simulated ``wipe_table`` task (docs/ablation.md).
+compares all four variants on the simulated ``wipe_table`` task (docs/ablation.md "Results").
 """
 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
+from brs_jax.config import load_config_file
+from brs_jax.experiment import ExperimentConfig
 from brs_jax.networks import ModelConfig
 
 
@@ -32,11 +35,7 @@ def model_config() -> ModelConfig:
     return ModelConfig(action_decoding="flat", obs_fusion="concat_mlp", use_color=False)
 
 
-def get_config():  # -> ExperimentConfig; imported inside so that model-only users do not load the trainer
+def get_config() -> ExperimentConfig:
     """The released training recipe (``configs/wbvima.py``) around :func:`model_config`; ``data.paths``
     must be given on the command line."""
-    from pathlib import Path
-
-    from brs_jax.config import load_config_file
-
     return dataclasses.replace(load_config_file(Path(__file__).with_name("wbvima.py")), model=model_config())

@@ -14,14 +14,13 @@ Expected runtime — an estimate, no full run was made:
   2026-12-13, load ≈ 6, so 300k steps ≈ 124–131 h); evaluation ≈ 5 min (3 × 100 episodes).
 * one GPU: not measured (no GPU was available to this task).
 
-Expected result: not measured. The quick-start recipe (a smaller model, 400 demonstrations, 4000 steps)
-already reaches 56 % entire-task success on the same task (docs/quickstart.md).
+Expected result: not measured. What the quick-start recipe (a smaller model, 400 demonstrations, 4000 steps)
+reaches on the same task: docs/quickstart.md "Expected output".
 """
 
 from brs_jax.data import DataConfig
+from brs_jax.experiment import ExperimentConfig, JobConfig, TrainConfig
 from brs_jax.networks import ModelConfig
-from brs_jax.quickstart import JobConfig
-from brs_jax.train import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:
