@@ -33,7 +33,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from brs_jax.networks import ModelConfig, Params, param_shapes, param_specs
+from brs_jax.layers import Params, param_shapes
+from brs_jax.networks import ModelConfig, param_specs
 
 LIGHTNING_PREFIX = "policy."
 _GPT = "transformer.lm"

@@ -4,7 +4,8 @@ The model (``wbvima_spec.md`` b): per observation step a proprioception token (R
 token (PointNet, ``pointnet.py``); a causal GPT over ``[prop_0, pcd_0, R_0, prop_1, pcd_1, R_1]`` whose
 readout tokens R condition the whole-body head: three conditional 1-D UNets (base 3, torso 4, arms 14),
 each conditioned on the readout and on the upstream parts' actions. The diffusion math (schedule, loss,
-sampler) lives in ``diffusion.py``; this module is the networks, their init, and the test inputs.
+sampler) lives in ``diffusion.py``, the small layers shared with ``models/`` in ``layers.py``; this module
+is the networks, their init, and the test inputs.
 
 Why plain functions and not Flax modules: the params tree maps one-to-one onto the reference state_dict
 (``convert.py``), the PointNet needs a custom VJP, and the sampler and the inference token cache call
@@ -34,9 +35,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import layout
-from brs_jax.pointnet import dense, gelu, pointnet_apply
-
-Params = dict[str, Any]
+from brs_jax.layers import (
+    Params,
+    ParamSpec,
+    conv1d,
+    conv_specs,
+    conv_transpose1d,
+    dense,
+    dropout,
+    dropout_keeps,
+    gelu,
+    group_norm,
+    host_rng,
+    layer_norm,
+    materialize,
+    mish,
+    mlp_apply,
+    mlp_specs,
+    norm_specs,
+    torch_dense_specs,
+)
+from brs_jax.pointnet import pointnet_apply
 
 _GPT_DECAYED = ("attn_qkv", "attn_out", "mlp_fc", "mlp_out", "mlp_gate")  # the 10 decayed matrices (spec d)
 # diffusion_policy builds the UNet's final Conv1dBlock without passing n_groups, so its GroupNorm always
@@ -164,196 +183,6 @@ class ModelConfig:
         return self.obs_window if self.obs_fusion == "attention" else 1
 
 
-# --- parameter init: a tree of specs, materialised with one draw per distribution ----------------------
-# Hundreds of separate PRNG draws make XLA compile init for ~30 s on this CPU; one uniform and one normal
-# draw, sliced, compile in about a second. The spec tree also gives every shape without computing anything.
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamSpec:
-    """How to initialise one leaf: ``uniform`` U(±scale), ``normal`` N(0, scale²), ``orthogonal`` (gain
-    scale, over the last axis as output), ``zeros`` or ``ones``."""
-
-    kind: Literal["uniform", "normal", "orthogonal", "zeros", "ones"]
-    shape: tuple[int, ...]
-    scale: float = 1.0
-
-
-def _is_spec(x: Any) -> bool:
-    return isinstance(x, ParamSpec)
-
-
-def materialize(specs: Any, key: jax.Array) -> Params:
-    """Draw every leaf of a spec tree; deterministic in ``key``."""
-    leaves, treedef = jax.tree.flatten(specs, is_leaf=_is_spec)
-    k_uniform, k_normal, k_orth = jax.random.split(key, 3)
-    pools = {}
-    for kind, k in (("uniform", k_uniform), ("normal", k_normal)):
-        total = sum(math.prod(leaf.shape) for leaf in leaves if leaf.kind == kind)
-        if kind == "uniform":
-            pools[kind] = jax.random.uniform(k, (total,), jnp.float32, -1.0, 1.0)
-        else:
-            pools[kind] = jax.random.normal(k, (total,), jnp.float32)
-    offsets = {"uniform": 0, "normal": 0}
-    out = []
-    for i, leaf in enumerate(leaves):
-        if leaf.kind in pools:
-            n = math.prod(leaf.shape)
-            start = offsets[leaf.kind]
-            offsets[leaf.kind] += n
-            out.append(leaf.scale * pools[leaf.kind][start : start + n].reshape(leaf.shape))
-        elif leaf.kind == "orthogonal":
-            init_fn = jax.nn.initializers.orthogonal(scale=leaf.scale)
-            out.append(init_fn(jax.random.fold_in(k_orth, i), leaf.shape, jnp.float32))
-        else:
-            out.append((jnp.zeros if leaf.kind == "zeros" else jnp.ones)(leaf.shape, jnp.float32))
-    return jax.tree.unflatten(treedef, out)
-
-
-def param_shapes(specs: Any) -> Any:
-    """The spec tree with each leaf replaced by its shape."""
-    return jax.tree.map(lambda s: s.shape, specs, is_leaf=_is_spec)
-
-
-def _torch_dense_specs(fan_in: int, fan_out: int) -> dict[str, ParamSpec]:
-    """PyTorch's default Linear init (kaiming-uniform with a = √5): weight and bias U(±1/√fan_in)."""
-    bound = 1.0 / math.sqrt(fan_in)
-    return {
-        "kernel": ParamSpec("uniform", (fan_in, fan_out), bound),
-        "bias": ParamSpec("uniform", (fan_out,), bound),
-    }
-
-
-def _conv_specs(kernel_size: int, c_in: int, c_out: int, fan_in: int | None = None) -> dict[str, ParamSpec]:
-    """Conv1d params, kernel (k, in, out), torch default init with fan_in = in·k (ConvTranspose1d: out·k)."""
-    bound = 1.0 / math.sqrt(c_in * kernel_size if fan_in is None else fan_in)
-    return {
-        "kernel": ParamSpec("uniform", (kernel_size, c_in, c_out), bound),
-        "bias": ParamSpec("uniform", (c_out,), bound),
-    }
-
-
-def _norm_specs(width: int) -> dict[str, ParamSpec]:
-    return {"scale": ParamSpec("ones", (width,)), "bias": ParamSpec("zeros", (width,))}
-
-
-def mlp_specs(widths: tuple[int, ...] | list[int], gain: float) -> dict[str, Any]:
-    """Linears between consecutive ``widths``: orthogonal weights with ``gain``, zero biases (spec b.3/b.4:
-    gain 1 for the PointNet, √2 for the ReLU MLPs)."""
-    return {
-        f"linear_{i}": {
-            "kernel": ParamSpec("orthogonal", (widths[i], widths[i + 1]), gain),
-            "bias": ParamSpec("zeros", (widths[i + 1],)),
-        }
-        for i in range(len(widths) - 1)
-    }
-
-
-def mlp_init(key: jax.Array, widths: tuple[int, ...] | list[int], gain: float = math.sqrt(2.0)) -> Params:
-    return materialize(mlp_specs(widths, gain), key)
-
-
-# --- small layers --------------------------------------------------------------------------------------
-
-
-def mish(x: jax.Array) -> jax.Array:
-    """Mish x·tanh(softplus(x)) with one exp: tanh(log(1 + n)) = n(n + 2) / (n(n + 2) + 2), n = eˣ.
-
-    As accurate as the textbook form (max relative error 2.8e-7 vs 3.5e-7 in float32, checked against
-    float64) and 3× cheaper to compile and run on XLA:CPU; above 20 it is x, as torch's softplus threshold.
-    """
-    n = jnp.exp(jnp.minimum(x, 20.0))
-    t = n * (n + 2.0)
-    return jnp.where(x > 20.0, x, x * t / (t + 2.0))
-
-
-def _conv(p: Params, xp: jax.Array, l_out: int, stride: int, reverse_taps: bool = False) -> jax.Array:
-    """Conv of an already padded (N, L_p, C_in) input: tap i of output l reads row l·stride + i (row
-    l + k − 1 − i with ``reverse_taps``), kernel (k, in, out).
-
-    im2col from k strided static slices, then one matmul. Measured on the 2-core CPU (2026-12-13,
-    interleaved A/B): at batch 1 a length-4 128→128 conv takes 9.9 µs this way against 12.4 µs with a 0/1
-    "taps" product (an extra tiny dot and a transpose per conv); the batch-1 sampler −2 ms; the batch-32
-    training gradient 263 vs 287 ms (compile +1.4 s).
-    """
-    k, c_in, c_out = p["kernel"].shape
-    if k == 1 and stride == 1 and xp.shape[1] == l_out:  # pointwise conv: no im2col needed
-        return xp @ p["kernel"][0] + p["bias"]
-    end = (l_out - 1) * stride + 1
-    starts = [k - 1 - i if reverse_taps else i for i in range(k)]
-    # stack + reshape, not a channel concat: XLA fuses it into one loop instead of a kernel per slice.
-    cols = jnp.stack([xp[:, s : s + end : stride] for s in starts], axis=2)
-    return cols.reshape(xp.shape[0], l_out, k * c_in) @ p["kernel"].reshape(k * c_in, c_out) + p["bias"]
-
-
-def _conv1d(p: Params, x: jax.Array, stride: int = 1, padding: tuple[int, int] | None = None) -> jax.Array:
-    """torch Conv1d on x (N, L, C_in) → (N, L', C_out); kernel (k, in, out). Default padding "same":
-    (k−1)//2 left, k//2 right — torch's k//2 on both sides for the reference's odd kernels (even kernels are
-    the cleaner extension; torch's padding would lengthen the sequence)."""
-    k = p["kernel"].shape[0]
-    left, right = ((k - 1) // 2, k // 2) if padding is None else padding
-    l_out = (x.shape[1] + left + right - k) // stride + 1
-    return _conv(p, jnp.pad(x, ((0, 0), (left, right), (0, 0))), l_out, stride)
-
-
-def _conv_transpose1d(p: Params, x: jax.Array, stride: int = 2, padding: int = 1) -> jax.Array:
-    """torch ConvTranspose1d(k, stride, padding): output length (L − 1)·stride − 2p + k (2L here).
-    The kernel is stored (k, in, out), i.e. the torch weight (in, out, k) with k moved first.
-
-    out[l] = Σ_i x_d[l + p − i]·W_i over the input dilated by ``stride`` (zeros between rows); padded by
-    k − 1 − p on both sides, tap i reads row l + k − 1 − i, so no kernel flip is materialised.
-    """
-    k = p["kernel"].shape[0]
-    edge = k - 1 - padding  # negative padding crops, as torch does for padding > k − 1
-    dilated = jax.lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), (edge, edge, stride - 1), (0, 0, 0)))
-    return _conv(p, dilated, (x.shape[1] - 1) * stride - 2 * padding + k, 1, reverse_taps=True)
-
-
-def _group_norm(p: Params, x: jax.Array, groups: int, eps: float = 1e-5) -> jax.Array:
-    """torch GroupNorm on (N, L, C): contiguous channel groups, biased variance, affine."""
-    n, length, c = x.shape
-    g = x.reshape(n, length, groups, c // groups)
-    mean = jnp.mean(g, axis=(1, 3), keepdims=True)
-    var = jnp.mean(jnp.square(g - mean), axis=(1, 3), keepdims=True)
-    g = (g - mean) * jax.lax.rsqrt(var + eps)
-    return g.reshape(n, length, c) * p["scale"] + p["bias"]
-
-
-def _layer_norm(p: Params, x: jax.Array, eps: float = 1e-5) -> jax.Array:
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
-
-
-def _dropout_keeps(
-    key: jax.Array | None, shapes: list[tuple[int, ...]], rate: float
-) -> list[jax.Array | None]:
-    """Keep masks for several dropout sites from ONE uniform draw (each separate PRNG draw costs ~0.5 s
-    of XLA:CPU compile time); ``None`` everywhere when ``key`` is None (eval) or the rate is 0."""
-    if key is None or rate == 0.0:
-        return [None] * len(shapes)
-    sizes = [math.prod(s) for s in shapes]
-    u = jax.random.uniform(key, (sum(sizes),))
-    offsets = np.cumsum([0, *sizes])
-    return [u[offsets[i] : offsets[i + 1]].reshape(s) >= rate for i, s in enumerate(shapes)]
-
-
-def _dropout(x: jax.Array, keep: jax.Array | None, rate: float) -> jax.Array:
-    return x if keep is None else jnp.where(keep, x / (1.0 - rate), 0.0)
-
-
-# --- ReLU MLPs (proprioception, goal, fusion) ----------------------------------------------------------
-
-
-def mlp_apply(params: Params, x: jax.Array, *, output_activation: bool) -> jax.Array:
-    n = len(params)
-    for i in range(n):
-        x = dense(params[f"linear_{i}"], x)
-        if i < n - 1 or output_activation:
-            x = jax.nn.relu(x)
-    return x
-
-
 # --- GPT -----------------------------------------------------------------------------------------------
 
 
@@ -372,11 +201,11 @@ def gpt_specs(cfg: ModelConfig) -> dict[str, Any]:
         specs[f"block_{i}"] = {
             "attn_qkv": linear(e, 3 * e),
             "attn_out": linear(e, e),
-            "ln_1": _norm_specs(e),
+            "ln_1": norm_specs(e),
             "mlp_fc": linear(e, 4 * e),
             "mlp_gate": linear(e, 4 * e, bias=False),
             "mlp_out": linear(4 * e, e),
-            "ln_2": _norm_specs(e),
+            "ln_2": norm_specs(e),
         }
     return specs
 
@@ -422,8 +251,8 @@ def gpt_apply(
     site_shapes = [(b, length, e)]
     for r in rows:
         site_shapes += [(b, heads, r, length), (b, r, e), (b, r, e)]
-    keeps = iter(_dropout_keeps(key, site_shapes, rate))
-    h = _dropout(x + params["pos_embed"][pos_ids], next(keeps), rate)
+    keeps = iter(dropout_keeps(key, site_shapes, rate))
+    h = dropout(x + params["pos_embed"][pos_ids], next(keeps), rate)
     neg = jnp.finfo(jnp.float32).min
     probs_all = []
     for i, r in enumerate(rows):
@@ -435,12 +264,12 @@ def gpt_apply(
         s = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hd)
         probs = jax.nn.softmax(jnp.where(allowed[length - r :], s, neg), axis=-1)
         probs_all.append(probs)
-        a = jnp.einsum("bhqk,bkhd->bqhd", _dropout(probs, next(keeps), rate), v).reshape(b, r, e)
-        a = _dropout(dense(p["attn_out"], a), next(keeps), rate)
-        n = _layer_norm(p["ln_1"], h + a)
+        a = jnp.einsum("bhqk,bkhd->bqhd", dropout(probs, next(keeps), rate), v).reshape(b, r, e)
+        a = dropout(dense(p["attn_out"], a), next(keeps), rate)
+        n = layer_norm(p["ln_1"], h + a)
         m = gelu(dense(p["mlp_fc"], n)) * dense(p["mlp_gate"], n)
-        m = _dropout(dense(p["mlp_out"], m), next(keeps), rate)
-        h = _layer_norm(p["ln_2"], n + m)
+        m = dropout(dense(p["mlp_out"], m), next(keeps), rate)
+        h = layer_norm(p["ln_2"], n + m)
     return (h, probs_all) if return_attention else h
 
 
@@ -456,14 +285,14 @@ def _unet_levels(cfg: ModelConfig, input_dim: int) -> tuple[list[tuple[int, int]
 
 def _res_specs(c_in: int, c_out: int, cond_dim: int, k: int) -> dict[str, Any]:
     p = {
-        "conv_0": _conv_specs(k, c_in, c_out),
-        "norm_0": _norm_specs(c_out),
-        "conv_1": _conv_specs(k, c_out, c_out),
-        "norm_1": _norm_specs(c_out),
-        "film": _torch_dense_specs(cond_dim, 2 * c_out),
+        "conv_0": conv_specs(k, c_in, c_out),
+        "norm_0": norm_specs(c_out),
+        "conv_1": conv_specs(k, c_out, c_out),
+        "norm_1": norm_specs(c_out),
+        "film": torch_dense_specs(cond_dim, 2 * c_out),
     }
     if c_in != c_out:
-        p["residual"] = _conv_specs(1, c_in, c_out)
+        p["residual"] = conv_specs(1, c_in, c_out)
     return p
 
 
@@ -474,8 +303,8 @@ def unet_specs(cfg: ModelConfig, input_dim: int, global_cond_dim: int) -> dict[s
     down, up = _unet_levels(cfg, input_dim)
     specs: dict[str, Any] = {
         "time_mlp": {
-            "linear_0": _torch_dense_specs(dsed, 4 * dsed),
-            "linear_1": _torch_dense_specs(4 * dsed, dsed),
+            "linear_0": torch_dense_specs(dsed, 4 * dsed),
+            "linear_1": torch_dense_specs(4 * dsed, dsed),
         }
     }
     for i, (c_in, c_out) in enumerate(down):
@@ -484,7 +313,7 @@ def unet_specs(cfg: ModelConfig, input_dim: int, global_cond_dim: int) -> dict[s
             "res_1": _res_specs(c_out, c_out, cond_dim, k),
         }
         if i < len(down) - 1:
-            level["downsample"] = _conv_specs(3, c_out, c_out)
+            level["downsample"] = conv_specs(3, c_out, c_out)
         specs[f"down_{i}"] = level
     mid = cfg.unet_down_dims[-1]
     specs["mid"] = {f"res_{i}": _res_specs(mid, mid, cond_dim, k) for i in range(2)}
@@ -494,11 +323,11 @@ def unet_specs(cfg: ModelConfig, input_dim: int, global_cond_dim: int) -> dict[s
             "res_1": _res_specs(c_in, c_in, cond_dim, k),
         }
         if i < len(down) - 1:  # diffusion_policy's `is_last` test compares with len(in_out): always upsample
-            level["upsample"] = _conv_specs(4, c_in, c_in, fan_in=c_in * 4)
+            level["upsample"] = conv_specs(4, c_in, c_in, fan_in=c_in * 4)
         specs[f"up_{i}"] = level
     start = cfg.unet_down_dims[0]
-    specs["final"] = {"conv": _conv_specs(k, start, start), "norm": _norm_specs(start)}
-    specs["out"] = _conv_specs(1, start, input_dim)
+    specs["final"] = {"conv": conv_specs(k, start, start), "norm": norm_specs(start)}
+    specs["out"] = conv_specs(1, start, input_dim)
     return specs
 
 
@@ -559,10 +388,10 @@ def unet_films(params: Params, time_features: jax.Array, cond: jax.Array) -> Par
 
 def _res_apply(p: Params, x: jax.Array, film: jax.Array, groups: int) -> jax.Array:
     c_out = p["conv_0"]["kernel"].shape[-1]
-    h = mish(_group_norm(p["norm_0"], _conv1d(p["conv_0"], x), groups))
+    h = mish(group_norm(p["norm_0"], conv1d(p["conv_0"], x), groups))
     h = film[:, None, :c_out] * h + film[:, None, c_out:]  # plain scale·h + bias (not 1 + scale)
-    h = mish(_group_norm(p["norm_1"], _conv1d(p["conv_1"], h), groups))
-    return h + (_conv1d(p["residual"], x) if "residual" in p else x)
+    h = mish(group_norm(p["norm_1"], conv1d(p["conv_1"], h), groups))
+    return h + (conv1d(p["residual"], x) if "residual" in p else x)
 
 
 def unet_body(cfg: ModelConfig, params: Params, x: jax.Array, films: Params) -> jax.Array:
@@ -576,7 +405,7 @@ def unet_body(cfg: ModelConfig, params: Params, x: jax.Array, films: Params) -> 
         x = _res_apply(level["res_1"], x, films[f"down_{i}"]["res_1"], g)
         skips.append(x)
         if "downsample" in level:
-            x = _conv1d(level["downsample"], x, stride=2, padding=(1, 1))
+            x = conv1d(level["downsample"], x, stride=2, padding=(1, 1))
     for block in ("res_0", "res_1"):
         x = _res_apply(params["mid"][block], x, films["mid"][block], g)
     for i in range(n_down - 1):
@@ -586,9 +415,9 @@ def unet_body(cfg: ModelConfig, params: Params, x: jax.Array, films: Params) -> 
         x = _res_apply(level["res_0"], x, films[f"up_{i}"]["res_0"], g)
         x = _res_apply(level["res_1"], x, films[f"up_{i}"]["res_1"], g)
         if "upsample" in level:
-            x = _conv_transpose1d(level["upsample"], x)
-    x = mish(_group_norm(params["final"]["norm"], _conv1d(params["final"]["conv"], x), FINAL_BLOCK_GROUPS))
-    return _conv1d(params["out"], x)
+            x = conv_transpose1d(level["upsample"], x)
+    x = mish(group_norm(params["final"]["norm"], conv1d(params["final"]["conv"], x), FINAL_BLOCK_GROUPS))
+    return conv1d(params["out"], x)
 
 
 def unet_apply(cfg: ModelConfig, params: Params, x: jax.Array, t: jax.Array, cond: jax.Array) -> jax.Array:
@@ -606,7 +435,7 @@ def global_cond(cond: jax.Array, upstream: list[jax.Array]) -> jax.Array:
 
 
 def param_specs(cfg: ModelConfig) -> dict[str, Any]:
-    """The spec tree of every parameter of ``cfg`` (see :func:`param_shapes`)."""
+    """The spec tree of every parameter of ``cfg`` (see ``layers.param_shapes``)."""
     e = cfg.embed_dim
     specs: dict[str, Any] = {
         "prop_mlp": mlp_specs(
@@ -742,21 +571,12 @@ def weight_decay_mask(params: Params) -> Params:
     return jax.tree_util.tree_map_with_path(decayed, params)
 
 
-def _host_rng(key: jax.Array | None) -> np.random.Generator:
-    """A numpy generator seeded from a JAX key: test inputs without compiling a PRNG program per shape."""
-    if key is None:
-        return np.random.default_rng(0)
-    if jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    return np.random.default_rng(np.asarray(key, np.uint32).ravel().tolist())
-
-
 def fake_obs(cfg: ModelConfig, batch_size: int, key: jax.Array | None = None) -> dict[str, jax.Array]:
     """Random normalised observations in the layout of ``docs/architecture.md`` §2 (tests, benchmarks),
     deterministic in ``key``. Clouds have their last eighth zero-padded, as the reference pads short clouds.
     Host-side (numpy seeded from the key, not traceable): no PRNG program is compiled per shape.
     """
-    return _fake_obs(cfg, batch_size, _host_rng(key))
+    return _fake_obs(cfg, batch_size, host_rng(key))
 
 
 def _fake_obs(cfg: ModelConfig, batch_size: int, rng: np.random.Generator) -> dict[str, jax.Array]:
@@ -778,7 +598,7 @@ def fake_batch(cfg: ModelConfig, batch_size: int, key: jax.Array | None = None) 
     Grippers are ±1 as in the data. The last sample's chunks run past the episode end: their tail is
     masked and padded with 1.0, as the reference's ``any_ones_like``.
     """
-    rng = _host_rng(key)
+    rng = host_rng(key)
     t_o, t_a = cfg.obs_window, cfg.action_horizon
     actions = rng.uniform(-1.0, 1.0, (batch_size, t_o, t_a, layout.ACTION_DIM))
     for g in ("left_gripper", "right_gripper"):

@@ -5,7 +5,7 @@ Two layers:
 
 * :class:`PolicyCore` — pure, jittable, vmappable functions over ``(params, state, raw_obs, keys)`` with a
   leading batch axis B: normalise proprioception (``NormStats.normalize_prop``), the point cloud
-  (``pointnet.preprocess_pointcloud`` with the crop box ``norm_stats.pcd_xyz_min/max``) or the goal
+  (``pointcloud_ops.preprocess_pointcloud`` with the crop box ``norm_stats.pcd_xyz_min/max``) or the goal
   (``NormStats.normalize_goal``); encode only the newest step; keep the previous T_o − 1 steps' tokens in
   the :class:`PolicyState`; sample; return the normalised (B, T_a, 21) chunk and its un-normalised parts.
   No host callbacks, so they run inside ``lax.scan`` over a batch of environments; :meth:`PolicyCore.reset`
@@ -41,7 +41,7 @@ from brs_jax import diffusion, layout, networks, protocol
 from brs_jax.checkpoint import Bundle, load_bundle
 from brs_jax.networks import ModelConfig, Params
 from brs_jax.normalize import NormStats
-from brs_jax.pointnet import preprocess_pointcloud
+from brs_jax.pointcloud_ops import preprocess_pointcloud
 
 POINTCLOUD_KEY_SALT = 0x5043  # fold_in constant of the downsampling key ("PC"); the sampler folds 0, 1, 2
 MAX_POINTS_FACTOR = 4  # default largest accepted cloud: 4 × the model's N points

@@ -178,7 +178,7 @@ def test_points_outside_the_task_box_are_cropped_as_at_inference(tmp_path):
     """Recordings keep their clouds as recorded; the cache drops what the policy's crop would drop."""
     import h5py
 
-    from brs_jax import pointnet
+    from brs_jax import pointcloud_ops
 
     path = tmp_path / "d.hdf5"
     synthetic.write_synthetic_training_file(path, seed=4, num_demos=1, lengths=[12], num_points=(16, 16))
@@ -192,7 +192,7 @@ def test_points_outside_the_task_box_are_cropped_as_at_inference(tmp_path):
     cfg = DataConfig(paths=(str(path),), task=synthetic.SYNTHETIC_TASK, num_points=16, cache_dir=str(tmp_path / "c"),
                      val_fraction=0.0, progress=False)  # fmt: skip
     loader = TrainLoader(cfg, 2)
-    keep = mask & np.asarray(pointnet.crop_mask(xyz, spec.pcd_xyz_min, spec.pcd_xyz_max))
+    keep = mask & np.asarray(pointcloud_ops.crop_mask(xyz, spec.pcd_xyz_min, spec.pcd_xyz_max))
     assert keep.sum() < mask.sum()
     np.testing.assert_array_equal(loader.pointclouds.counts, keep.sum(axis=1))
     lo, hi = np.asarray(spec.pcd_xyz_min), np.asarray(spec.pcd_xyz_max)

@@ -237,11 +237,11 @@ def test_shuffled_view_gives_every_environment_another_ones_cloud():
 
 
 def test_zeroed_view_is_all_padding_after_the_shared_preprocessing():
-    from brs_jax import pointnet
+    from brs_jax import pointcloud_ops
 
     obs = _cloud_obs(3)
     seen = evaluate.view_obs(obs, jnp.int32(evaluate.VIEWS.index("zeroed")), jax.random.key(0))
-    xyz, rgb, valid = pointnet.preprocess_pointcloud(
+    xyz, rgb, valid = pointcloud_ops.preprocess_pointcloud(
         seen[layout.POINTCLOUD_XYZ], seen[layout.POINTCLOUD_RGB], seen[layout.POINTCLOUD_MASK],
         xyz_min=jnp.array([0.0, -1.0, -0.3]), xyz_max=jnp.array([2.0, 1.0, 1.5]), num_points=8,
     )  # fmt: skip

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from brs_jax.pointnet import farthest_point_sample, normalize_pointcloud_np, preprocess_pointcloud
+from brs_jax.pointcloud_ops import farthest_point_sample, normalize_pointcloud_np, preprocess_pointcloud
 
 
 def _fps_reference(x, n):

@@ -18,7 +18,7 @@ from brs_jax import diffusion, layout, networks
 from brs_jax.checkpoint import Bundle, save_bundle
 from brs_jax.networks import ModelConfig
 from brs_jax.normalize import NormStats
-from brs_jax.pointnet import preprocess_pointcloud
+from brs_jax.pointcloud_ops import preprocess_pointcloud
 from brs_jax.policy import Policy, PolicyCore, batch_observations, bucket_for, point_buckets
 from brs_jax.protocol import ProtocolError
 from tests.fixtures.small_model import TINY, TINY_GOAL

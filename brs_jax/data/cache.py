@@ -7,7 +7,7 @@ W = max(num_points, most real points in any frame). Each row holds the frame's r
 box first, in recorded order, then zeros: exactly the reference's zero padding in normalised space.
 ``pcd-<key>-counts.npy`` holds that point count per frame (the loader random-subsets frames with more than
 num_points, as the reference). Points outside the box are dropped here with the policy's own crop
-(``pointnet.crop_mask``), so training sees what inference sees whatever crop the recording was made with
+(``pointcloud_ops.crop_mask``), so training sees what inference sees whatever crop the recording was made with
 (recordings keep their clouds as recorded; the reference's Jetson node crops with its own cutoff).
 
 The key hashes the source files' paths, sizes and mtimes, num_points and the box, so a changed file or task
@@ -115,7 +115,7 @@ def open_or_build(
 ) -> PointCloudCache:
     """The cache of ``refs`` (in this order), built now if no valid one exists in ``cache_dir``."""
     # Lazy: the shared host-side normaliser lives beside the jax ops; only building the cache needs it.
-    from brs_jax.pointnet import crop_mask, normalize_pointcloud_np
+    from brs_jax.pointcloud_ops import crop_mask, normalize_pointcloud_np
 
     cache_dir = cache_dir or DEFAULT_CACHE_DIR
     os.makedirs(cache_dir, exist_ok=True)

@@ -7,8 +7,8 @@ reference), places each camera with the forward kinematics of :mod:`brs_jax.r1_k
 simulator is built from, ``r1_kinematics.json``; the camera frames at the tips of its chains ``head_camera``,
 ``left_wrist_camera``, ``right_wrist_camera``), in the base-COM frame of recorded data (``hardware_spec.md``
 d), moves every point into that frame, crops to the task's box (``layout.TaskSpec``, with
-``pointnet.crop_mask``), and, when more points remain than the policy's N, downsamples: a uniformly random
-N-subset (the reference's default) or farthest-point sampling (``pointnet.farthest_point_sample``). The
+``pointcloud_ops.crop_mask``), and, when more points remain than the policy's N, downsamples: a uniformly random
+N-subset (the reference's default) or farthest-point sampling (``pointcloud_ops.farthest_point_sample``). The
 output is what the reference publishes: ``PointCloud2`` with fields x, y, z, rgb (float32, colour
 0x00RRGGBB), height 1, width ≤ N, frame ``base_link``.
 
@@ -43,7 +43,7 @@ from typing import Any, Literal
 import jax
 import numpy as np
 
-from brs_jax import layout, pointnet, r1_kinematics
+from brs_jax import layout, pointcloud_ops, r1_kinematics
 from brs_jax.hw import ros_msgs as msgs
 from brs_jax.hw.looping import PeriodicThread, ThreadOwner
 from brs_jax.hw.rosbridge import RosbridgeClient
@@ -141,7 +141,7 @@ def transform_points(xyz: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return xyz @ rot.T + t
 
 
-_crop_mask = jax.jit(pointnet.crop_mask)
+_crop_mask = jax.jit(pointcloud_ops.crop_mask)
 
 
 def _bucket(n: int) -> int:
@@ -150,7 +150,7 @@ def _bucket(n: int) -> int:
 
 
 def _crop(xyz: np.ndarray, cfg: FusionConfig) -> np.ndarray:
-    """``pointnet.crop_mask`` of (M, 3) host points (padded with NaN, which no box contains)."""
+    """``pointcloud_ops.crop_mask`` of (M, 3) host points (padded with NaN, which no box contains)."""
     pad = np.full((_bucket(len(xyz)), 3), np.nan, np.float32)
     pad[: len(xyz)] = xyz
     return np.asarray(_crop_mask(pad, cfg.xyz_min, cfg.xyz_max))[: len(xyz)]
@@ -173,7 +173,7 @@ def _cropped(
 
 @functools.partial(jax.jit, static_argnums=1)
 def _fps(xyz: jax.Array, n: int, mask: jax.Array) -> jax.Array:
-    return pointnet.farthest_point_sample(xyz, n, mask)[0]
+    return pointcloud_ops.farthest_point_sample(xyz, n, mask)[0]
 
 
 def _downsample(

@@ -40,12 +40,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from brs_jax import layout, networks
+from brs_jax import layers, layout, networks
 from brs_jax.hw.ros_msgs import ZED_CAMERAS
+from brs_jax.layers import Params, ParamSpec, dense
 from brs_jax.models import resnet
 from brs_jax.models.resnet import ResNetConfig, image_key
-from brs_jax.networks import ModelConfig, Params, ParamSpec
-from brs_jax.pointnet import dense
+from brs_jax.networks import ModelConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,9 +123,9 @@ def _encoder_specs(cfg: ACTConfig) -> dict[str, Any]:
     return {
         f"layer_{i}": {
             "self_attn": _attn_specs(e),
-            "norm1": networks._norm_specs(e),
+            "norm1": layers.norm_specs(e),
             **_ff_specs(e, f),
-            "norm2": networks._norm_specs(e),
+            "norm2": layers.norm_specs(e),
         }
         for i in range(cfg.enc_layers)
     }
@@ -133,19 +133,19 @@ def _encoder_specs(cfg: ACTConfig) -> dict[str, Any]:
 
 def param_specs(cfg: ACTConfig) -> dict[str, Any]:
     e, f, a = cfg.hidden_dim, cfg.dim_feedforward, layout.ACTION_DIM
-    linear = networks._torch_dense_specs
+    linear = layers.torch_dense_specs
     decoder: dict[str, Any] = {
         f"layer_{i}": {
             "self_attn": _attn_specs(e),
-            "norm1": networks._norm_specs(e),
+            "norm1": layers.norm_specs(e),
             "cross_attn": _attn_specs(e),
-            "norm2": networks._norm_specs(e),
+            "norm2": layers.norm_specs(e),
             **_ff_specs(e, f),
-            "norm3": networks._norm_specs(e),
+            "norm3": layers.norm_specs(e),
         }
         for i in range(cfg.dec_layers)
     }
-    decoder["norm"] = networks._norm_specs(e)
+    decoder["norm"] = layers.norm_specs(e)
     return {
         "backbone": resnet.param_specs(cfg.resnet),
         "input_proj": linear(cfg.resnet.feature_dim, e),  # the 1×1 Conv2d
@@ -168,7 +168,7 @@ def param_specs(cfg: ACTConfig) -> dict[str, Any]:
 
 @functools.partial(jax.jit, static_argnums=0)
 def init(cfg: ACTConfig, key: jax.Array) -> Params:
-    return networks.materialize(param_specs(cfg), key)
+    return layers.materialize(param_specs(cfg), key)
 
 
 def weight_decay_mask(params: Params) -> Params:
@@ -206,7 +206,7 @@ def sine_embedding_2d(h: int, w: int, dim: int) -> np.ndarray:
 
 def _dropout_sites(cfg: ACTConfig, b: int, n_cvae: int, n_src: int) -> list[tuple[int, ...]]:
     """Shapes of every dropout site in call order, so all masks come from one uniform draw (each separate
-    PRNG draw costs ~0.5 s of XLA:CPU compile time, ``networks._dropout_keeps``)."""
+    PRNG draw costs ~0.5 s of XLA:CPU compile time, ``layers.dropout_keeps``)."""
     e, f, h, q = cfg.hidden_dim, cfg.dim_feedforward, cfg.n_heads, cfg.chunk_size
 
     def enc(n: int) -> list[tuple[int, ...]]:
@@ -238,13 +238,13 @@ def _attention(
     s = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(e // heads)
     if key_valid is not None:
         s = jnp.where(key_valid[:, None, None, :], s, jnp.finfo(s.dtype).min)
-    probs = networks._dropout(jax.nn.softmax(s, axis=-1), next(keeps), cfg.dropout)
+    probs = layers.dropout(jax.nn.softmax(s, axis=-1), next(keeps), cfg.dropout)
     return dense(p["out_proj"], jnp.einsum("bhqk,bkhd->bqhd", probs, v).reshape(b, lq, e))
 
 
 def _feed_forward(cfg: ACTConfig, p: Params, x: jax.Array, keeps: Iterator[jax.Array | None]) -> jax.Array:
-    h = networks._dropout(jax.nn.relu(dense(p["linear1"], x)), next(keeps), cfg.dropout)
-    return networks._dropout(dense(p["linear2"], h), next(keeps), cfg.dropout)
+    h = layers.dropout(jax.nn.relu(dense(p["linear1"], x)), next(keeps), cfg.dropout)
+    return layers.dropout(dense(p["linear2"], h), next(keeps), cfg.dropout)
 
 
 def _encode(
@@ -256,12 +256,12 @@ def _encode(
     key_valid: jax.Array | None = None,
 ) -> jax.Array:
     """DETR's post-norm encoder (no final norm): the position embedding joins queries and keys only."""
-    ln = networks._layer_norm
+    ln = layers.layer_norm
     for i in range(cfg.enc_layers):
         lp = p[f"layer_{i}"]
         qk = x + pos
         a = _attention(cfg, lp["self_attn"], qk, qk, x, keeps, key_valid)
-        x = ln(lp["norm1"], x + networks._dropout(a, next(keeps), cfg.dropout))
+        x = ln(lp["norm1"], x + layers.dropout(a, next(keeps), cfg.dropout))
         x = ln(lp["norm2"], x + _feed_forward(cfg, lp, x, keeps))
     return x
 
@@ -270,16 +270,16 @@ def _decode(
     cfg: ACTConfig, p: Params, memory: jax.Array, pos: jax.Array, query_pos: jax.Array, keeps: Iterator
 ) -> jax.Array:
     """DETR's post-norm decoder over zero targets, then its final LayerNorm."""
-    ln = networks._layer_norm
+    ln = layers.layer_norm
     x = jnp.zeros((memory.shape[0], *query_pos.shape), memory.dtype)
     mem_k = memory + pos
     for i in range(cfg.dec_layers):
         lp = p[f"layer_{i}"]
         q = x + query_pos
         a = _attention(cfg, lp["self_attn"], q, q, x, keeps)
-        x = ln(lp["norm1"], x + networks._dropout(a, next(keeps), cfg.dropout))
+        x = ln(lp["norm1"], x + layers.dropout(a, next(keeps), cfg.dropout))
         a = _attention(cfg, lp["cross_attn"], x + query_pos, mem_k, memory, keeps)
-        x = ln(lp["norm2"], x + networks._dropout(a, next(keeps), cfg.dropout))
+        x = ln(lp["norm2"], x + layers.dropout(a, next(keeps), cfg.dropout))
         x = ln(lp["norm3"], x + _feed_forward(cfg, lp, x, keeps))
     return ln(p["norm"], x)
 
@@ -340,7 +340,7 @@ def predict(
     img, img_pos = _image_tokens(cfg, params, features)
     n_cvae = 0 if actions is None else 2 + cfg.chunk_size
     sites = _dropout_sites(cfg, b, n_cvae, 2 + img.shape[1])
-    keeps = iter(networks._dropout_keeps(dropout_key, sites, cfg.dropout))
+    keeps = iter(layers.dropout_keeps(dropout_key, sites, cfg.dropout))
     if actions is None:
         mu = logvar = None
         z = jnp.zeros((b, cfg.latent_dim), jnp.float32)

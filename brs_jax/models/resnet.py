@@ -34,17 +34,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax.convert import ConvertError, strip_prefix
-from brs_jax.networks import (
+from brs_jax.layers import (
     Params,
     ParamSpec,
-    _group_norm,
-    _host_rng,
-    _norm_specs,
-    _torch_dense_specs,
+    dense,
+    group_norm,
+    host_rng,
     materialize,
+    norm_specs,
     param_shapes,
+    torch_dense_specs,
 )
-from brs_jax.pointnet import dense
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -102,24 +102,24 @@ def _conv_spec(kh: int, kw: int, c_in: int, c_out: int) -> dict[str, ParamSpec]:
 def param_specs(cfg: ResNetConfig) -> dict[str, Any]:
     """Spec tree of every parameter, named after torchvision's modules (``bn*`` hold GroupNorm affines)."""
     w0 = cfg.widths[0]
-    specs: dict[str, Any] = {"conv1": _conv_spec(7, 7, 3, w0), "bn1": _norm_specs(w0)}
+    specs: dict[str, Any] = {"conv1": _conv_spec(7, 7, 3, w0), "bn1": norm_specs(w0)}
     c_in = w0
     for i, (w, n) in enumerate(zip(cfg.widths, cfg.blocks)):
         stage = {}
         for j in range(n):
             block = {
                 "conv1": _conv_spec(3, 3, c_in, w),
-                "bn1": _norm_specs(w),
+                "bn1": norm_specs(w),
                 "conv2": _conv_spec(3, 3, w, w),
-                "bn2": _norm_specs(w),
+                "bn2": norm_specs(w),
             }
             if _stride(i, j) != 1 or c_in != w:
-                block["downsample"] = {"0": _conv_spec(1, 1, c_in, w), "1": _norm_specs(w)}
+                block["downsample"] = {"0": _conv_spec(1, 1, c_in, w), "1": norm_specs(w)}
             stage[str(j)] = block
             c_in = w
         specs[f"layer{i + 1}"] = stage
     if cfg.out_dim is not None:
-        specs["fc"] = _torch_dense_specs(cfg.feature_dim, cfg.out_dim)
+        specs["fc"] = torch_dense_specs(cfg.feature_dim, cfg.out_dim)
     return specs
 
 
@@ -157,7 +157,7 @@ def fake_image_obs(
 ) -> dict[str, jax.Array]:
     """Random image observations (tests, benchmarks): normalised ``prop`` (B, T, prop_dim) and uint8
     images per camera, deterministic in ``key`` (host-side numpy, as ``networks.fake_obs``)."""
-    rng = _host_rng(key)
+    rng = host_rng(key)
     lead = (batch_size, steps)
     obs = {"prop": jnp.asarray(rng.uniform(-1.0, 1.0, (*lead, prop_dim)), jnp.float32)}
     for cam in cameras:
@@ -173,7 +173,7 @@ def _conv(p: Params, x: jax.Array, stride: int, padding: int) -> jax.Array:
 
 def _norm(cfg: ResNetConfig, p: Params, x: jax.Array) -> jax.Array:
     n, h, w, c = x.shape
-    return _group_norm(p, x.reshape(n, h * w, c), c // cfg.group_size).reshape(n, h, w, c)
+    return group_norm(p, x.reshape(n, h * w, c), c // cfg.group_size).reshape(n, h, w, c)
 
 
 def _block(cfg: ResNetConfig, p: Params, x: jax.Array, stride: int) -> jax.Array:

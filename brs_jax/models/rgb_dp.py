@@ -30,11 +30,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from brs_jax import diffusion, layout, networks
+from brs_jax import diffusion, layers, layout, networks
 from brs_jax.hw.ros_msgs import ZED_CAMERAS
+from brs_jax.layers import Params
 from brs_jax.models import resnet
 from brs_jax.models.resnet import ResNetConfig, image_key
-from brs_jax.networks import ModelConfig, Params
+from brs_jax.networks import ModelConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,8 +103,8 @@ def param_specs(cfg: RGBDPConfig) -> dict[str, Any]:
     fusion = [cfg.obs_window * cfg.step_feature_dim, *cfg.fusion_hidden_dims, cfg.cond_dim]
     return {
         "encoders": {cam: resnet.param_specs(cfg.resnet) for cam in cfg.cameras},
-        "prop_mlp": networks.mlp_specs(prop, math.sqrt(2.0)),
-        "fusion_mlp": networks.mlp_specs(fusion, math.sqrt(2.0)),
+        "prop_mlp": layers.mlp_specs(prop, math.sqrt(2.0)),
+        "fusion_mlp": layers.mlp_specs(fusion, math.sqrt(2.0)),
         "heads": {"flat": networks.unet_specs(cfg.diffusion, layout.ACTION_DIM, cfg.cond_dim)},
     }
 
@@ -112,7 +113,7 @@ def param_specs(cfg: RGBDPConfig) -> dict[str, Any]:
 def init(cfg: RGBDPConfig, key: jax.Array) -> Params:
     """Fresh params: torchvision's ResNet init, the proprio/fusion MLPs' orthogonal √2, the UNet's torch
     defaults (as brs-jax's DP3)."""
-    return networks.materialize(param_specs(cfg), key)
+    return layers.materialize(param_specs(cfg), key)
 
 
 def _images(cfg: RGBDPConfig, obs: dict[str, Any], cam: str) -> jax.Array:
@@ -130,11 +131,11 @@ def encode(cfg: RGBDPConfig, params: Params, obs: dict[str, Any]) -> jax.Array:
     b, t = prop.shape[:2]
     if t != cfg.obs_window:
         raise ValueError(f"obs['prop'] has {t} steps; RGBDPConfig.obs_window={cfg.obs_window}")
-    feats = [networks.mlp_apply(params["prop_mlp"], prop, output_activation=True)]
+    feats = [layers.mlp_apply(params["prop_mlp"], prop, output_activation=True)]
     for cam in cfg.cameras:
         feats.append(resnet.apply(cfg.resnet, params["encoders"][cam], _images(cfg, obs, cam)))
     fused = jnp.concatenate(feats, axis=-1).reshape(b, t * cfg.step_feature_dim)
-    return networks.mlp_apply(params["fusion_mlp"], fused, output_activation=False)
+    return layers.mlp_apply(params["fusion_mlp"], fused, output_activation=False)
 
 
 def loss_with_noise(

@@ -3,7 +3,7 @@
 Each camera (ZED 2 head, ZED Mini wrists; ``hardware_spec.md`` e) casts a regular grid of rays from its ROS
 body frame (``*_left_camera_frame``: x forward, z up) over its field of view. A ray that hits a geom within
 the camera's depth range gives a point with the geom's color; the points of all cameras are put in the
-base-COM frame, cropped to the task's box with the shared ``pointnet.crop_mask`` and, when more rays than
+base-COM frame, cropped to the task's box with the shared ``pointcloud_ops.crop_mask`` and, when more rays than
 ``num_points`` were cast, downsampled with the shared samplers. Rays see the first surface, so occlusion
 is exact for the primitive geometry; depth is the ZED's (along the optical axis), clipped at the real
 ranges; colors are flat (no texture or lighting); optional Gaussian depth noise.
@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from brs_jax import layout, pointnet
+from brs_jax import layout, pointcloud_ops
 from brs_jax.sim import r1
 
 # Geom groups rays can hit: the scene (0) and the robot's links (1); not drawn-only details (2) or markers (3+).
@@ -130,13 +130,13 @@ class PointCloudSensor:
         xyz, rgb, valid = self.world_points(m, d, k_ray)
         p, rot = d.site_xpos[self.base_site], d.site_xmat[self.base_site].reshape(3, 3)
         xyz = r1.to_base_com((xyz - p) @ rot)
-        keep = valid & pointnet.crop_mask(xyz, self.xyz_min, self.xyz_max)
+        keep = valid & pointcloud_ops.crop_mask(xyz, self.xyz_min, self.xyz_max)
         n = self.cfg.num_points
         if xyz.shape[0] > n:
             if self.cfg.downsample == "fps":
-                idx, ok = pointnet.farthest_point_sample(xyz, n, keep)
+                idx, ok = pointcloud_ops.farthest_point_sample(xyz, n, keep)
             else:
-                idx, ok = pointnet.random_sample(k_sample, keep, n)
+                idx, ok = pointcloud_ops.random_sample(k_sample, keep, n)
             xyz, rgb, keep = xyz[idx], rgb[idx], ok
         elif xyz.shape[0] < n:
             pad = n - xyz.shape[0]
