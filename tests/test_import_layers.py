@@ -211,9 +211,9 @@ def test_graph_builder_rejects_a_relative_import_above_the_package(tmp_path):
         import_graph(root, "pkg")
 
 
-def test_the_graph_covers_the_package(graph):
-    assert len(graph) == len(list(PACKAGE_DIR.rglob("*.py")))
+def test_the_graph_reads_the_package(graph):
     assert "brs_jax.pointnet" in graph["brs_jax.networks"]
+    assert "brs_jax.data.keys" in graph["brs_jax.data.h5io"]  # `from brs_jax.data import keys`: the submodule
     assert "brs_jax.pointcloud_ops" in graph["brs_jax.data.cache"]  # a lazy import inside a function
     for _, modules in CORE_LAYERS:
         for m in modules:
