@@ -62,7 +62,7 @@ def learning_curve(
     A step already in ``OUT/curve.json`` with the same episodes and seed is not evaluated again;
     ``evaluator`` reuses a compiled :class:`brs_jax.evaluate.Evaluator` with a policy of this model."""
     from brs_jax import evaluate, mjx_env
-    from brs_jax.metrics import write_text_atomic
+    from brs_jax.atomic import write_text_atomic
 
     workdir, out = Path(workdir), Path(out)
     out.mkdir(parents=True, exist_ok=True)
