@@ -35,7 +35,7 @@ import brs_jax.sim  # noqa: F401  first: imports mujoco.mjx with its stdout noti
 import jax
 import numpy as np
 
-from brs_jax import evaluate, mjx_env, networks
+from brs_jax import evaluate, networks, sim
 from brs_jax.checkpoint import Bundle, load_bundle
 from brs_jax.compile_cache import enable_compilation_cache
 from brs_jax.quickstart import DEFAULT_CONFIG, load_job
@@ -66,7 +66,7 @@ def main() -> None:
     enable_compilation_cache()
 
     job, experiment = load_job(args.config)
-    env = mjx_env.make(job.task)
+    env = sim.make(job.task)
     if args.bundle:
         bundle = load_bundle(args.bundle)
     else:

@@ -36,7 +36,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx, rollout
 
-from brs_jax import config, mjx_env
+from brs_jax import config, mjx_env, sim
 from brs_jax.compile_cache import enable_compilation_cache
 
 
@@ -148,7 +148,7 @@ def bench_pointcloud(env, batch: int, repeats: int) -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
-        "--task", default="put_box_on_shelf", choices=sorted(mjx_env.TASKS), help="task whose MJCF is timed"
+        "--task", default="put_box_on_shelf", choices=sorted(sim.TASKS), help="task whose MJCF is timed"
     )
     p.add_argument("--batches", default="1,16,64,256", help="comma-separated batch sizes for MJX")
     p.add_argument("--physics-steps", type=int, default=100, help="physics steps per timed MJX call")
@@ -167,8 +167,8 @@ def main() -> None:
     args = p.parse_args()
     enable_compilation_cache()
 
-    cfg = config.apply_overrides(mjx_env.default_config(args.task), args.overrides)
-    env = mjx_env.make(args.task, cfg)
+    cfg = config.apply_overrides(sim.default_config(args.task), args.overrides)
+    env = sim.make(args.task, cfg)
     batches = [int(b) for b in args.batches.split(",")]
     load_before = os.getloadavg()[0]
     physics, control, compile_s = {}, {}, {}

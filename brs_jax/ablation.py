@@ -457,10 +457,10 @@ def write_report(spec: AblationSpec, out: str | Path, references: Mapping[str, A
 
 def collect_demos(spec: AblationSpec, path: Path) -> None:
     """``spec.demos`` expert demonstrations of ``spec.task`` (seeds 0, 1, …) into ``path``."""
-    from brs_jax import mjx_env
+    from brs_jax import sim
     from brs_jax.sim import collect
 
-    res = collect.collect(mjx_env.make(spec.task), spec.demos, path, seed=0)
+    res = collect.collect(sim.make(spec.task), spec.demos, path, seed=0)
     print(
         f"wrote {path}: {res.episodes} episodes, expert success {res.successes}/{res.attempted}, "
         f"{res.seconds:.0f} s",

@@ -535,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--task",
         default="wipe_table",
         help="the task whose deployment settings apply (start pose, base range and limit, gripper close "
-        "stroke): a simulated task (brs_jax.mjx_env.TASKS) for --robot sim, a reference task "
+        "stroke): a simulated task (brs_jax.sim.TASKS) for --robot sim, a reference task "
         "(brs_jax.layout.REFERENCE_TASKS) for --robot real",
     )
     p.add_argument("--seed", type=int, default=0, help="randomisation seed of the simulated task")

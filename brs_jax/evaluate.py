@@ -28,7 +28,7 @@ How the policy runs (the reference's synchronous loop, ``wbvima_spec.md`` e.4; :
 The **no-op** controller holds the current pose: base velocity 0, torso and arm targets = the measured joint
 positions, each gripper commanded to its current state (closed when its stroke ≤ 50 mm), normalised with
 the environment's ``NormStats`` — i.e. ``normalize_actions`` of the current proprioception with the base
-replaced by zero velocity. The **expert** is ``sim.experts.make_expert(env)`` acting every step, as when the
+replaced by zero velocity. The **expert** is ``sim.make_expert(env)`` acting every step, as when the
 demonstrations were collected.
 
 Per episode the loop records the metrics at its first ``done`` (success or the horizon; later steps do not
@@ -63,11 +63,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from brs_jax import eval_stats, layout, mjx_env
+from brs_jax import eval_stats, layout, mjx_env, sim
 from brs_jax.checkpoint import Bundle, load_bundle
+from brs_jax.mjx_env import State
 from brs_jax.normalize import NormStats
 from brs_jax.policy import PolicyCore
-from brs_jax.sim.env_base import SAFETY_METRICS, R1Env, State
+from brs_jax.sim.env_base import SAFETY_METRICS, R1Env
 
 POLICY, NOOP, EXPERT = "policy", "noop", "expert"
 CONTROLLERS = (POLICY, NOOP, EXPERT)
@@ -213,9 +214,7 @@ class ExpertController:
 
     @classmethod
     def build(cls, env: R1Env) -> ExpertController:
-        from brs_jax.sim import experts
-
-        return cls(experts.make_expert(env))
+        return cls(sim.make_expert(env))
 
     def init(self, params: Any, states: State, keys: jax.Array) -> Any:
         return jax.vmap(self.expert.init)(states)
@@ -684,8 +683,8 @@ def make_env_for_data(paths: Sequence[str]) -> R1Env:
     from brs_jax import config as config_lib
 
     task, cfg = sim_task_of_data(paths)
-    cls = type(mjx_env.default_config(task))
-    return mjx_env.make(task, config_lib.from_dict(cls, cfg) if cfg is not None else None)
+    cls = type(sim.default_config(task))
+    return sim.make(task, config_lib.from_dict(cls, cfg) if cfg is not None else None)
 
 
 def make_training_hook(
@@ -714,7 +713,7 @@ def make_training_hook(
 
         def hook(step: int, bundle: Bundle) -> dict[str, float]:
             if held["evaluator"] is None:
-                env = mjx_env.make(task) if task is not None else make_env_for_data(cfg.data.paths)
+                env = sim.make(task) if task is not None else make_env_for_data(cfg.data.paths)
                 held["evaluator"] = Evaluator.for_bundle(
                     env,
                     bundle,
@@ -756,7 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--bundle", help="inference bundle (python -m brs_jax.export); needed for 'policy'")
-    p.add_argument("--task", required=True, choices=sorted(mjx_env.TASKS), help="simulated task")
+    p.add_argument("--task", required=True, choices=sorted(sim.TASKS), help="simulated task")
     p.add_argument("--episodes", type=int, default=100, help="episodes per controller (default 100)")
     p.add_argument("--batch", type=int, default=16, help="environments simulated together (default 16)")
     p.add_argument(
@@ -812,9 +811,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "--bundle is required to evaluate the policy (or drop 'policy' from --controllers)"
             )
         bundle = load_bundle(args.bundle) if args.bundle and POLICY in controllers else None
-        env = mjx_env.make(
-            args.task, config_lib.apply_overrides(mjx_env.default_config(args.task), args.overrides)
-        )
+        env = sim.make(args.task, config_lib.apply_overrides(sim.default_config(args.task), args.overrides))
         evaluator = Evaluator.for_bundle(
             env, bundle, args.batch, baselines=[c for c in controllers if c != POLICY],
             start_idx=args.action_execute_start_idx, action_repeat=args.action_repeat, max_steps=args.max_steps,

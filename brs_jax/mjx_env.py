@@ -1,81 +1,81 @@
-"""Functional environments of the simulated R1 (MuJoCo Playground style): the task registry, ``make``, and
-the wrappers that add batching and auto-reset.
+"""The functional environment base, as in MuJoCo Playground: ``State``, the ``MjxEnv`` base class, the
+wrappers that add batching and auto-reset, and ``rollout``.
 
-    env = make("wipe_table")                      # or make("put_box_on_shelf", config)
+    from brs_jax import sim
+    env = sim.make("wipe_table")                   # a task of the registry (brs_jax.sim.registry)
     state = jax.jit(env.reset)(jax.random.key(0))  # State: data, obs, reward, done, metrics, info
-    state = jax.jit(env.step)(state, action21)     # one 10 Hz policy step, normalised action
-    batched = VmapWrapper(env)                     # reset(keys (B,)), step(states, actions (B, 21))
+    state = jax.jit(env.step)(state, action21)     # one policy step
+    batched = VmapWrapper(env)                     # reset(keys (B,)), step(states, actions (B, ...))
 
-Every environment carries ``task_spec`` (a ``layout.TaskSpec``) and ``norm_stats``
-(``NormStats.reference(task_spec)``), so a policy trained on its demonstrations normalises as the data did.
-Batching lives only in the wrappers; an ``Env`` works on one environment.
+An ``MjxEnv`` works on one environment; batching lives only in the wrappers. This module knows no robot and
+no task: the R1 environment (``brs_jax.sim.env_base``) and the tasks (``brs_jax.sim.tasks``) build on it.
 """
 
 from __future__ import annotations
 
-import importlib
-import types
+import abc
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
 
-from brs_jax.sim.env_base import R1Env, State
-
-Env = R1Env
-
-# name -> "module:Class"; imported on first use so that listing tasks costs nothing.
-TASKS: types.MappingProxyType[str, str] = types.MappingProxyType(
-    {
-        "wipe_table": "brs_jax.sim.tasks.wipe_table:WipeTable",
-        "lift_box": "brs_jax.sim.tasks.lift_box:LiftBox",
-        "put_box_on_shelf": "brs_jax.sim.tasks.put_box_on_shelf:PutBoxOnShelf",
-    }
-)
-
-__all__ = ["TASKS", "AutoResetWrapper", "Env", "State", "VmapWrapper", "default_config", "make", "rollout"]
+__all__ = ["AutoResetWrapper", "MjxEnv", "State", "VmapWrapper", "Wrapper", "rollout"]
 
 
-def _task_class(task_name: str) -> type[R1Env]:
-    if task_name not in TASKS:
-        raise KeyError(f"unknown task {task_name!r}; available: {sorted(TASKS)}")
-    module, cls = TASKS[task_name].split(":")
-    return getattr(importlib.import_module(module), cls)
+@struct.dataclass
+class State:
+    """One environment's state (a pytree): the MJX data, the observation dict, the step's reward, whether
+    the episode ended, the episode's metrics and everything else the environment carries (``info``)."""
+
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
 
 
-def default_config(task_name: str) -> Any:
-    """The task's default config (a frozen dataclass; override fields with ``brs_jax.config``)."""
-    return _task_class(task_name).config_class()
+class MjxEnv(abc.ABC):
+    """An environment on MJX: pure ``reset(rng) -> State`` and ``step(state, action) -> State`` (jit them at
+    the call site). A subclass compiles its model in ``__init__`` and keeps the host and device copies."""
 
+    config: Any
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
 
-def make(task_name: str, config: Any = None) -> R1Env:
-    """Build a task's environment (compiles its MJCF and puts it on the device)."""
-    cls = _task_class(task_name)
-    if config is not None and not isinstance(config, cls.config_class):
-        raise TypeError(
-            f"make({task_name!r}): config must be a {cls.config_class.__name__}, got {type(config).__name__}; "
-            f"start from default_config({task_name!r})"
-        )
-    return cls(config)
+    @abc.abstractmethod
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh, randomised episode."""
+
+    @abc.abstractmethod
+    def step(self, state: State, action: jax.Array) -> State:
+        """One step with ``action``."""
+
+    @property
+    def unwrapped(self) -> MjxEnv:
+        return self
 
 
 class Wrapper:
     """Forwards everything it does not override to the wrapped environment."""
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: MjxEnv | Wrapper) -> None:
         self.env = env
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.env, name)
 
     @property
-    def unwrapped(self) -> R1Env:
-        return self.env.unwrapped if isinstance(self.env, Wrapper) else self.env
+    def unwrapped(self) -> MjxEnv:
+        return self.env.unwrapped
 
 
 class VmapWrapper(Wrapper):
-    """A batch of independent environments: ``reset(keys (B,))``, ``step(states, actions (B, 21))``."""
+    """A batch of independent environments: ``reset(keys (B,))``, ``step(states, actions (B, ...))``."""
 
     def reset(self, rng: jax.Array) -> State:
         return jax.vmap(self.env.reset)(rng)
@@ -85,9 +85,10 @@ class VmapWrapper(Wrapper):
 
 
 class AutoResetWrapper(Wrapper):
-    """Starts a new episode where one ended. The returned state of that step is the new episode's first
-    state with ``done`` True; the finished episode's metrics are in ``info['episode_metrics']`` (which always
-    holds the metrics of the latest finished episode, zeros before the first)."""
+    """Starts a new episode where one ended, from ``info['rng']``. The returned state of that step is the new
+    episode's first state with ``done`` True; the finished episode's metrics are in
+    ``info['episode_metrics']`` (which always holds the metrics of the latest finished episode, zeros before
+    the first)."""
 
     def reset(self, rng: jax.Array) -> State:
         state = self.env.reset(rng)
@@ -109,7 +110,7 @@ class AutoResetWrapper(Wrapper):
 
 
 def rollout(
-    env: Any,
+    env: MjxEnv | Wrapper,
     policy: Callable[[State, Any, jax.Array], tuple[jax.Array, Any]],
     policy_state: Any,
     state: State,
@@ -121,7 +122,8 @@ def rollout(
     ``policy(state, policy_state, key) -> (action, policy_state)``; works for one or a batch of
     environments as long as ``env`` and ``policy`` agree. Returns the final state, the final policy state and
     the per-step trajectory ``{"obs", "action", "command", "done", "metrics", "reward"}`` stacked on axis 0,
-    where ``obs`` is the observation the action was chosen from.
+    where ``obs`` is the observation the action was chosen from and ``command`` the environment's
+    ``info['command']`` after the step.
     """
 
     def body(carry: tuple, key: jax.Array) -> tuple[tuple, dict[str, Any]]:

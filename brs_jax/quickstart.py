@@ -46,7 +46,7 @@ JOB_PREFIX = "job."
 class JobConfig:
     """The job around the training run: what to collect and how to evaluate."""
 
-    task: str = "wipe_table"  # simulated task (brs_jax.mjx_env.TASKS)
+    task: str = "wipe_table"  # simulated task (brs_jax.sim.TASKS)
     demos: int = 400  # successful expert demonstrations to collect
     collect_batch: int = 16  # environments per collection batch
     collect_seed: int = 0  # first collection episode seed (episode i: seed + i)
@@ -123,14 +123,14 @@ def _train_complete(train_dir: Path, num_steps: int) -> bool:
 
 def run(workdir: str | Path, job: JobConfig, experiment: Any, *, progress: bool = True) -> dict[str, Any]:
     """Collect → train → export → evaluate in ``workdir``; returns the evaluation reports by controller."""
-    from brs_jax import eval_stats, evaluate, mjx_env
+    from brs_jax import eval_stats, evaluate, sim
     from brs_jax.checkpoint import export_bundle, load_bundle
     from brs_jax.metrics import write_text_atomic
     from brs_jax.sim import collect
     from brs_jax.train import train
 
-    if job.task not in mjx_env.TASKS:
-        raise config_lib.ConfigError(f"job.task={job.task!r}: expected one of {sorted(mjx_env.TASKS)}")
+    if job.task not in sim.TASKS:
+        raise config_lib.ConfigError(f"job.task={job.task!r}: expected one of {sorted(sim.TASKS)}")
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     data_path = workdir / "data" / f"{job.task}.h5"
@@ -138,7 +138,7 @@ def run(workdir: str | Path, job: JobConfig, experiment: Any, *, progress: bool 
     experiment = dataclasses.replace(
         experiment, data=dataclasses.replace(experiment.data, paths=(str(data_path),), progress=progress)
     )
-    env = mjx_env.make(job.task)
+    env = sim.make(job.task)
     clock = _StageClock()
 
     with clock.stage(

@@ -22,9 +22,9 @@ def rng() -> np.random.Generator:
 # --- simulated tasks: a test module sets ``TASK = "<name>"`` and gets these, built once per module -----------
 @pytest.fixture(scope="module")
 def env(request: pytest.FixtureRequest):
-    from brs_jax import mjx_env
+    from brs_jax import sim
 
-    return mjx_env.make(request.module.TASK)
+    return sim.make(request.module.TASK)
 
 
 @pytest.fixture(scope="module")

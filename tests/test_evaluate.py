@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from brs_jax import config as config_lib
-from brs_jax import eval_stats, evaluate, layout, mjx_env, networks
+from brs_jax import eval_stats, evaluate, layout, networks, sim
 from brs_jax.checkpoint import Bundle
 from brs_jax.data import DataConfig
 from brs_jax.data.synthetic import write_synthetic_training_file
@@ -66,7 +66,7 @@ def probe_name(start: int, repeat: int) -> str:
 
 @pytest.fixture(scope="module")
 def env():
-    return mjx_env.make("wipe_table")
+    return sim.make("wipe_table")
 
 
 @pytest.fixture(scope="module")

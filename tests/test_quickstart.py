@@ -12,14 +12,14 @@ from pathlib import Path
 import pytest
 
 from brs_jax import config as config_lib
-from brs_jax import mjx_env, quickstart
+from brs_jax import quickstart, sim
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quickstart.py"
 
 
 def test_the_shipped_job_is_a_wipe_table_run_evaluated_away_from_the_demonstration_seeds():
     job, exp = quickstart.load_job(CONFIG)
-    assert job.task in mjx_env.TASKS
+    assert job.task in sim.TASKS
     assert exp.model.obs_modality == "goal"  # wipe_table is state-based
     # Demonstrations use seeds collect_seed …; evaluation episodes must not be among them (at most twice
     # as many attempts as demos are made).

@@ -94,10 +94,10 @@ def test_the_collectors_link_poses_are_the_post_processings(rng):
     reference post-processing's FK) of the same joints, with its quaternion convention."""
     import mujoco
 
-    from brs_jax import mjx_env
+    from brs_jax import sim
     from brs_jax.sim import collect
 
-    env = mjx_env.make("wipe_table")
+    env = sim.make("wipe_table")
     d = mujoco.MjData(env.mj_model)
     lo = np.array(layout.TORSO_LOW + layout.ARM_LOW * 2)
     hi = np.array(layout.TORSO_HIGH + layout.ARM_HIGH * 2)

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from brs_jax import ablation, layout, mjx_env
+from brs_jax import ablation, layout, sim
 from brs_jax import config as config_lib
 from brs_jax.data.synthetic import write_synthetic_training_file
 from brs_jax.metrics import read_csv
@@ -26,23 +26,23 @@ RECIPE = ROOT / "configs" / "lift_box_pointcloud_cpu.py"
 def test_recipe_reads_the_sensor_cloud_as_it_is():
     job, cfg = load_job(RECIPE)
     assert job.task == "lift_box" and job.vision_check and job.eval_episodes >= 100
-    sensor = mjx_env.default_config("lift_box").pointcloud
+    sensor = sim.default_config("lift_box").pointcloud
     # One cloud size end to end: the simulated fusion output, the loader and the PointNet.
     assert sensor.num_points == cfg.data.num_points == cfg.model.num_points
     assert cfg.model.obs_modality == "pointcloud" and cfg.model.use_color
     assert (cfg.model.obs_fusion, cfg.model.action_decoding) == ("attention", "autoregressive")
 
 
-@pytest.mark.parametrize("task", sorted(mjx_env.TASKS))
+@pytest.mark.parametrize("task", sorted(sim.TASKS))
 def test_make_without_a_config_builds_the_tasks_default(task):
     # lift_box derives from put_box_on_shelf: its own defaults, not its parent's.
-    assert mjx_env.make(task).config == mjx_env.default_config(task)
+    assert sim.make(task).config == sim.default_config(task)
 
 
 def test_lift_box_randomises_the_box_beyond_what_proprioception_shows():
-    c = mjx_env.default_config("lift_box")
+    c = sim.default_config("lift_box")
     assert c.box_x[1] - c.box_x[0] >= 0.4 and c.box_y[1] - c.box_y[0] >= 0.4 and c.box_yaw > 0
-    env = mjx_env.make("lift_box")
+    env = sim.make("lift_box")
     reset = jax.jit(env.reset)
     a, b = reset(jax.random.key(0)), reset(jax.random.key(1))
     # Different boxes, identical proprioception at the start: only the cloud tells them apart.
@@ -57,7 +57,7 @@ def test_lift_box_randomises_the_box_beyond_what_proprioception_shows():
 
 
 def test_recipe_trains_a_few_steps(tmp_path):
-    env = mjx_env.make("lift_box")
+    env = sim.make("lift_box")
     _, cfg = load_job(
         RECIPE, ["train.num_steps=3", "train.log_every=1", "train.checkpoint_every=3", "data.progress=false"]
     )

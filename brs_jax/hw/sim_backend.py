@@ -1,4 +1,4 @@
-"""The simulated R1 as a real-time robot: native MuJoCo stepping of a task's MJCF from ``brs_jax.mjx_env``.
+"""The simulated R1 as a real-time robot: native MuJoCo stepping of a task's MJCF from ``brs_jax.sim``.
 
 The environment supplies the compiled model, the randomised start (``env.reset``), the task's command
 restrictions (``wipe_table`` locks the base and torso joints 1–2) and the 100 Hz controllers of
@@ -47,10 +47,9 @@ class SimR1Backend:
         import jax
         import jax.numpy as jnp
 
-        from brs_jax import mjx_env
-        from brs_jax.sim import controllers, r1
+        from brs_jax.sim import controllers, r1, registry
 
-        self.env = env = mjx_env.make(task, config)
+        self.env = env = registry.make(task, config)
         self.task = task
         self.task_spec: layout.TaskSpec = env.task_spec
         self.model = env.mj_model

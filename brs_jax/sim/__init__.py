@@ -1,5 +1,6 @@
 """The batched MJX simulator of the Galaxea R1: model, controllers, tasks, experts, point clouds, collection,
-rendering. Environments are built with ``brs_jax.mjx_env.make``."""
+rendering. Environments are built by name with ``make`` (``registry.py``); they build on the env base
+``brs_jax.mjx_env``."""
 
 import contextlib
 import os
@@ -12,3 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # (the collector's and the benchmark's JSON lines).
 with contextlib.redirect_stdout(sys.stderr):
     from mujoco import mjx  # noqa: F401
+
+from brs_jax.sim.registry import TASKS, default_config, make, make_expert
+
+__all__ = ["TASKS", "default_config", "make", "make_expert"]

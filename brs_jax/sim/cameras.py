@@ -294,16 +294,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     import json
     import time
 
-    from brs_jax import mjx_env
     from brs_jax.compile_cache import enable_compilation_cache
-    from brs_jax.sim import collect
+    from brs_jax.sim import collect, registry
 
     p = argparse.ArgumentParser(
         prog="python -m brs_jax.sim.cameras",
         description="The sim<->real check of the point-cloud fusion on states of a scripted-expert episode: "
         "one JSON line per state and shading (Chamfer distance in mm per camera and fused, colour error).",
     )
-    p.add_argument("--task", default="put_box_on_shelf", help="a point-cloud task of brs_jax.mjx_env")
+    p.add_argument("--task", default="put_box_on_shelf", help="a point-cloud task of brs_jax.sim.TASKS")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--steps", type=int, nargs="+", default=[0, 40, 80, 120], help="policy steps to check")
     p.add_argument("--shading", nargs="+", choices=("flat", "lit"), default=["flat", "lit"])
@@ -311,7 +310,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="render every camera at this size (the ZED driver's 168 x 94) instead of the ray grid's")  # fmt: skip
     args = p.parse_args(argv)
     enable_compilation_cache()
-    env = mjx_env.make(args.task)
+    env = registry.make(args.task)
     runner = collect.ExpertRunner.build(env)
     _, states = runner.run(np.array([args.seed]), max_steps=max(args.steps) + 1, keep_states=True)
     size = None if args.zed_size is None else dict.fromkeys(msgs.ZED_CAMERAS, tuple(args.zed_size))

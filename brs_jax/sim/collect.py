@@ -2,7 +2,7 @@
 
     python -m brs_jax.sim.collect --task wipe_table --episodes 200 --out data/wipe_table.h5
 
-Batches of environments run the task's expert (``experts.py``; jitted expert and environment steps, the
+Batches of environments run the task's expert (``experts.py``, looked up in ``registry.py``; jitted expert and environment steps, the
 same programs the tests and the renderer use); each episode is cut at its first ``done`` (success, or the
 horizon) and written with ``brs_jax.data.write_training_file``: the keys of ``brs_jax.data.keys`` (what the reference trainer reads),
 robot units (gripper strokes 0-100 mm, actions as the commands R1Interface would publish), the point cloud
@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import config, layout, mjx_env, r1_kinematics
-from brs_jax.sim import controllers, experts
-from brs_jax.sim.env_base import R1Env, State
+from brs_jax.mjx_env import State
+from brs_jax.sim import controllers, registry
+from brs_jax.sim.env_base import R1Env
 
 
 @dataclasses.dataclass
@@ -82,7 +83,7 @@ class ExpertRunner:
     @classmethod
     def build(cls, env: R1Env) -> ExpertRunner:
         benv = mjx_env.VmapWrapper(env)
-        expert = experts.make_expert(env)
+        expert = registry.make_expert(env)
         return cls(
             env,
             jax.jit(benv.reset),
@@ -335,7 +336,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m brs_jax.sim.collect",
         description="Collect scripted-expert demonstrations of a simulated task as a BRS training HDF5 file.",
     )
-    p.add_argument("--task", required=True, choices=sorted(mjx_env.TASKS), help="simulated task")
+    p.add_argument("--task", required=True, choices=sorted(registry.TASKS), help="simulated task")
     p.add_argument("--episodes", type=int, required=True, help="number of episodes to write")
     p.add_argument("--out", help="output .h5 file (written atomically); required unless --evaluate-only")
     p.add_argument(
@@ -357,8 +358,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from brs_jax.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
-    cfg = config.apply_overrides(mjx_env.default_config(args.task), args.overrides)
-    env = mjx_env.make(args.task, cfg)
+    cfg = config.apply_overrides(registry.default_config(args.task), args.overrides)
+    env = registry.make(args.task, cfg)
     if args.evaluate_only:
         print(json.dumps(evaluate_expert(env, args.episodes, batch_size=args.batch_size, seed=args.seed)))
         return 0

@@ -6,7 +6,12 @@ task's :class:`NormStats`, becomes a robot command (``controllers.py``), and the
 scene, the randomisation, its observation extras (goal or point cloud), and its success and reward; this
 class does the physics loop, proprioception and the safety counters.
 
-Everything here works on one environment; batching is ``vmap`` in ``brs_jax.mjx_env``'s wrappers.
+``State`` is ``brs_jax.mjx_env.State``: ``obs`` is the raw observation dict of ``docs/architecture.md`` §1
+(robot units); ``metrics`` holds the episode's sub-task flags (ever achieved), ``success`` and the safety
+counters (counts of policy steps with a violation); ``info`` holds the RNG (``rng``), the policy-step counter
+(``step``), the controller state, the last robot ``command`` (robot units, what a recorder stores as the
+action) and the task state (``task``). Everything here works on one environment; batching is ``vmap`` in
+``brs_jax.mjx_env``'s wrappers.
 """
 
 from __future__ import annotations
@@ -18,30 +23,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from flax import struct
 from mujoco import mjx
 
 from brs_jax import layout
+from brs_jax.mjx_env import MjxEnv, State
 from brs_jax.normalize import NormStats
 from brs_jax.sim import controllers, r1, scene
-
-
-@struct.dataclass
-class State:
-    """One environment's state (a pytree).
-
-    ``obs`` is the raw observation dict of ``docs/architecture.md`` §1 (robot units). ``metrics`` holds the
-    episode's sub-task flags (ever achieved), ``success`` and the safety counters (counts of policy steps
-    with a violation). ``info`` holds the RNG (``rng``), the policy-step counter (``step``), the controller
-    state, the last robot ``command`` (robot units, what a recorder stores as the action) and task state.
-    """
-
-    data: mjx.Data
-    obs: dict[str, jax.Array]
-    reward: jax.Array
-    done: jax.Array
-    metrics: dict[str, jax.Array]
-    info: dict[str, Any]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +44,7 @@ class SafetyConfig:
 SAFETY_METRICS = ("collisions", "joint_limit_hits", "excessive_force")
 
 
-class R1Env:
+class R1Env(MjxEnv):
     """Base class of the R1 tasks. Subclasses set ``name`` and implement the ``_task_*`` hooks."""
 
     name: ClassVar[str] = ""

@@ -5,8 +5,9 @@ An expert is a pair of pure, vmappable functions
     init(state) -> expert_state
     act(state, expert_state, key) -> (action21, expert_state)   # normalised action, as a policy's
 
-so evaluation can run it in the same fused loop as a learned policy (no host callbacks). ``make_expert(env)``
-returns the task's expert; it reads only ``state.data`` and the task state, never future information.
+so evaluation can run it in the same fused loop as a learned policy (no host callbacks). The registry's
+``brs_jax.sim.make_expert(env)`` returns the task's expert; it reads only ``state.data`` and the task state,
+never future information.
 """
 
 from __future__ import annotations
@@ -20,27 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import layout
+from brs_jax.mjx_env import State
 from brs_jax.sim import ik
-from brs_jax.sim.env_base import R1Env, State
+from brs_jax.sim.env_base import R1Env
 
 
 @dataclasses.dataclass(frozen=True)
 class Expert:
     init: Callable[[State], Any]
     act: Callable[[State, Any, jax.Array], tuple[jax.Array, Any]]
-
-
-def make_expert(env: R1Env) -> Expert:
-    """The scripted expert of ``env``'s task."""
-    builders = {
-        "wipe_table": wipe_table_expert,
-        "put_box_on_shelf": put_box_on_shelf_expert,
-        "lift_box": put_box_on_shelf_expert,  # its first five phases; the episode ends once the box is up
-    }
-    env = getattr(env, "unwrapped", env)
-    if env.name not in builders:
-        raise KeyError(f"no expert for task {env.name!r}; available: {sorted(builders)}")
-    return builders[env.name](env)
 
 
 def _action(

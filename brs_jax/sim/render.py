@@ -151,11 +151,11 @@ def render_expert_episode(
     pointcloud_png_path: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Run the task's expert for one episode and write its video (every ``stride``-th policy step)."""
-    from brs_jax import config, mjx_env
-    from brs_jax.sim import collect
+    from brs_jax import config
+    from brs_jax.sim import collect, registry
 
-    cfg = config.apply_overrides(mjx_env.default_config(task), overrides)
-    env = mjx_env.make(task, cfg)
+    cfg = config.apply_overrides(registry.default_config(task), overrides)
+    env = registry.make(task, cfg)
     runner = collect.ExpertRunner.build(env)
     ro, states = runner.run(np.array([seed]), keep_states=True)
     renderer = EpisodeRenderer(env, width, height)
@@ -180,9 +180,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m brs_jax.sim.render",
         description="Render one scripted-expert episode of a simulated task to an MP4 or GIF video.",
     )
-    from brs_jax import mjx_env
+    from brs_jax.sim import registry
 
-    p.add_argument("--task", required=True, choices=sorted(mjx_env.TASKS), help="simulated task")
+    p.add_argument("--task", required=True, choices=sorted(registry.TASKS), help="simulated task")
     p.add_argument("--out", required=True, help="video file, .mp4 or .gif")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--width", type=int, default=320, help="frame width (pixels)")

@@ -1,1 +1,1 @@
-"""One module per simulated task; registered in ``brs_jax.mjx_env.TASKS``."""
+"""One module per simulated task; registered in ``brs_jax.sim.registry.TASKS``."""

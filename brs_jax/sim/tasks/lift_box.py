@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from brs_jax import layout
-from brs_jax.sim.env_base import State
+from brs_jax.mjx_env import State
 from brs_jax.sim.pointcloud import PointCloudConfig
 from brs_jax.sim.tasks.put_box_on_shelf import PutBoxOnShelf, PutBoxOnShelfConfig
 

@@ -27,8 +27,9 @@ import numpy as np
 from mujoco import mjx
 
 from brs_jax import layout
+from brs_jax.mjx_env import State
 from brs_jax.sim import controllers, r1, scene
-from brs_jax.sim.env_base import R1Env, SafetyConfig, State
+from brs_jax.sim.env_base import R1Env, SafetyConfig
 from brs_jax.sim.pointcloud import PointCloudConfig, PointCloudSensor
 
 # Bookcase (shelf frame: origin on the floor at the middle of its front edge, x into the bookcase).

@@ -21,8 +21,9 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from brs_jax import layout
+from brs_jax.mjx_env import State
 from brs_jax.sim import controllers, r1, scene
-from brs_jax.sim.env_base import R1Env, SafetyConfig, State
+from brs_jax.sim.env_base import R1Env, SafetyConfig
 
 # A round sponge: one contact point whose normal passes through its centre, so pressing does not twist the
 # compliant wrist (a flat box tips onto one corner under the paper's wrist gains).
