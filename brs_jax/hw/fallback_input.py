@@ -40,8 +40,8 @@ import numpy as np
 from brs_jax import layout
 from brs_jax.hw.joycon import AxisCalibration
 from brs_jax.hw.joycon_mapping import JoyConInput
+from brs_jax.hw.operator_device import OperatorInput
 from brs_jax.hw.robot import ARM_SIDES
-from brs_jax.hw.teleop import OperatorInput
 
 _ARM_LOW, _ARM_HIGH = np.asarray(layout.ARM_LOW), np.asarray(layout.ARM_HIGH)
 # key → (which stick, axis index, value); "left+click" is the clicked left stick (yaw).

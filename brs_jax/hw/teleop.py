@@ -29,16 +29,17 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from typing import Protocol
 
 import numpy as np
 
 from brs_jax import layout
 from brs_jax.data import keys
+from brs_jax.hw.fallback_input import GamepadDevice, KeyboardDevice
 from brs_jax.hw.joycon import AXES, JoyConDevice, StickCalibration, StickFilter, calibrate_axis
 from brs_jax.hw.joycon_mapping import JoyConInput, MappingConfig, WholeBodyMapping
-from brs_jax.hw.joylo import BilateralLoop, JoyLoArms, JoyLoFault, JoyLoReading
+from brs_jax.hw.joylo import BilateralLoop, JoyLoArms, JoyLoFault
 from brs_jax.hw.looping import RateLoop
+from brs_jax.hw.operator_device import OperatorDevice, OperatorInput
 from brs_jax.hw.recorder import RECORDING, Recorder
 from brs_jax.hw.robot import ARM_SIDES, R1Interface, RobotState, SafetyConfig
 
@@ -56,32 +57,6 @@ class TeleopConfig:
     engage_tolerance: float = 0.3  # rad per joint between JoyLo and the robot's arms to start tracking
     recover_every_s: float = 0.5
     status_every_s: float = 0.2
-
-
-@dataclasses.dataclass(frozen=True)
-class OperatorInput:
-    """One poll of the operator's devices."""
-
-    left: JoyConInput
-    right: JoyConInput
-    arms: Mapping[str, np.ndarray] | None = None  # R1 arm targets (clipped), None = no arm input
-    reading: JoyLoReading | None = None  # JoyLo's raw angles (for the bilateral law)
-    fresh: bool = True  # False: the stick/button source went silent → the base must stop
-    quit: bool = False
-
-
-class OperatorDevice(Protocol):
-    def poll(self) -> OperatorInput: ...
-
-    def feedback(
-        self, inp: OperatorInput, q_robot: Mapping[str, np.ndarray], qd_robot: Mapping[str, np.ndarray]
-    ) -> None: ...
-
-    def reset(self, q_arms: Mapping[str, np.ndarray]) -> None: ...
-
-    def recover(self) -> None: ...
-
-    def close(self) -> None: ...
 
 
 class JoyLoJoyCons:
@@ -403,9 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="sim",
         help="the simulated R1 (MuJoCo, real time) or the real one over rosbridge",
     )
-    p.add_argument(
-        "--task", default="wipe_table", help="simulated task (brs_jax.mjx_env.TASKS) for --robot sim"
-    )
+    p.add_argument("--task", default="wipe_table", help="simulated task (brs_jax.sim.TASKS) for --robot sim")
     p.add_argument("--seed", type=int, default=0, help="randomisation seed of the simulated task")
     p.add_argument(
         "--rosbridge",
@@ -559,12 +532,8 @@ def _make_robot(args: argparse.Namespace) -> tuple[R1Interface, dict]:
 
 def _make_device(args: argparse.Namespace) -> OperatorDevice:
     if args.input == "keyboard":
-        from brs_jax.hw.fallback_input import KeyboardDevice
-
         return KeyboardDevice()
     if args.input == "gamepad":
-        from brs_jax.hw.fallback_input import GamepadDevice
-
         return GamepadDevice(args.gamepad_device)
     calibration = StickCalibration.load(args.joycon_calibration)
     joylo = None
