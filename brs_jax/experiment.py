@@ -95,7 +95,7 @@ class ExperimentConfig:
 class JobConfig:
     """The quick-start job around the training run: what to collect and how to evaluate."""
 
-    task: str = "wipe_table"  # simulated task (brs_jax.mjx_env.TASKS)
+    task: str = "wipe_table"  # simulated task (brs_jax.sim.TASKS)
     demos: int = 400  # successful expert demonstrations to collect
     collect_batch: int = 16  # environments per collection batch
     collect_seed: int = 0  # first collection episode seed (episode i: seed + i)

@@ -61,7 +61,7 @@ def learning_curve(
     ``OUT/curve.json`` ({"success": {step: report}, "val": validation_curve}) and ``OUT/curve.png``.
     A step already in ``OUT/curve.json`` with the same episodes and seed is not evaluated again;
     ``evaluator`` reuses a compiled :class:`brs_jax.evaluate.Evaluator` with a policy of this model."""
-    from brs_jax import evaluate, mjx_env
+    from brs_jax import evaluate, sim
     from brs_jax.atomic import write_text_atomic
 
     workdir, out = Path(workdir), Path(out)
@@ -89,7 +89,7 @@ def learning_curve(
         )
         if evaluator is None:
             data_paths = bundle.meta["experiment_config"]["data"]["paths"]
-            env = mjx_env.make(task) if task is not None else evaluate.make_env_for_data(data_paths)
+            env = sim.make(task) if task is not None else evaluate.make_env_for_data(data_paths)
             evaluator = evaluate.Evaluator.for_bundle(env, bundle, batch_size, baselines=())
         rep = evaluator.run(evaluate.POLICY, bundle.params, episodes, seed, progress=progress).summary()
         # Through JSON, so a fresh report equals the one a rerun reads back (tuples become lists).

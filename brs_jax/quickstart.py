@@ -87,14 +87,14 @@ def run(
     workdir: str | Path, job: JobConfig, experiment: ExperimentConfig, *, progress: bool = True
 ) -> dict[str, Any]:
     """Collect → train → export → evaluate in ``workdir``; returns the evaluation reports by controller."""
-    from brs_jax import eval_stats, evaluate, mjx_env
+    from brs_jax import eval_stats, evaluate, sim
     from brs_jax.atomic import write_text_atomic
     from brs_jax.checkpoint import export_bundle, load_bundle
     from brs_jax.sim import collect
     from brs_jax.train import train
 
-    if job.task not in mjx_env.TASKS:
-        raise config_lib.ConfigError(f"job.task={job.task!r}: expected one of {sorted(mjx_env.TASKS)}")
+    if job.task not in sim.TASKS:
+        raise config_lib.ConfigError(f"job.task={job.task!r}: expected one of {sorted(sim.TASKS)}")
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     data_path = workdir / "data" / f"{job.task}.h5"
@@ -102,7 +102,7 @@ def run(
     experiment = dataclasses.replace(
         experiment, data=dataclasses.replace(experiment.data, paths=(str(data_path),), progress=progress)
     )
-    env = mjx_env.make(job.task)
+    env = sim.make(job.task)
     clock = _StageClock()
 
     with clock.stage(

@@ -260,7 +260,6 @@ def test_serve_imports_no_diffusion_or_networks(graph):
     assert not bad, "serve imports the model:\n" + "\n".join(bad)
 
 
-@pytest.mark.xfail(strict=True, reason="until h3 lands (mjx_env is the env base, sim/ imports it)")
 def test_mjx_env_imports_nothing_of_sim(graph):
     bad = direct_violations(graph, ["brs_jax.mjx_env"], ["brs_jax.sim"])
     assert not bad, "mjx_env imports the simulator:\n" + "\n".join(bad)
