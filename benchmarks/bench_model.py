@@ -1,12 +1,12 @@
 """WB-VIMA model benchmark: inference latency on the server path and the training step, one JSON line.
 
-Inference (batch 1, 4096 points, T_o 2, DDIM 16): the realistic server path, ``diffusion.infer_step``:
-encode only the newest observation, reuse the previous step's cached tokens, run the GPT and the 3 × 16
-UNet steps, all in one compiled program, with the params the server and ``Policy`` use
-(``diffusion.prepare_inference``: the sampler's parameter-only constants computed once per checkpoint;
-``infer_unprepared_p50_ms`` is the same call with the plain params). Also timed: the full-window
-``sample`` (both steps encoded, what a cache-less server pays), ``encode_step`` alone and the sampler from
-tokens alone.
+Inference (batch 1, 4096 points, T_o 2, DDIM 16): the path that serves, ``brs_jax.policy.Engine.run``
+(what the server's worker and ``Policy`` call): a validated raw observation batched on the host, cropped and
+normalised, only the newest step encoded with the previous step's cached tokens, the GPT and the 3 × 16
+UNet steps with the sampler constants prepared once per checkpoint, the chunk back in numpy.
+``infer_unprepared_p50_ms`` is the engine's step program with the constants computed inside each call.
+Also timed: the full-window ``diffusion.sample`` (both steps encoded, what a cache-less server pays), the
+encoder of one step (``networks.tokenize``, ``encode_step_p50_ms``) and the sampler from tokens alone.
 
 Training (batch 64, 4096 points): loss + gradient + optax AdamW update (the reference's weight-decay mask
 and global-norm clipping), jitted, with the PointNet's sparse (argmax) backward and with plain autodiff.
@@ -35,8 +35,12 @@ import jax
 import numpy as np
 import optax
 
-from brs_jax import diffusion, networks
+from brs_jax import diffusion, layout, networks
+from brs_jax.checkpoint import Bundle
 from brs_jax.compile_cache import enable_compilation_cache
+from brs_jax.normalize import NormStats
+from brs_jax.observation import PHYSICAL_RANGES, validate_observation
+from brs_jax.policy import Engine, PolicyState, batch_observations, cloud_bucket
 
 
 def log(msg: str) -> None:
@@ -79,42 +83,75 @@ def interleaved_ms(fns: dict, rounds: int = 5, warmup: int = 3) -> dict[str, np.
     return {name: np.asarray(v) for name, v in out.items()}
 
 
+def raw_observation(rng: np.random.Generator, task: layout.TaskSpec, points: int) -> dict[str, np.ndarray]:
+    """A raw observation inside the robot's ranges with a cloud of ``points`` in the crop box (as a robot
+    that crops and downsamples sends it)."""
+    obs = {k: rng.uniform(r.low, r.high).astype(np.float32).reshape(() if len(r.low) == 1 else -1)
+           for k, r in PHYSICAL_RANGES.items()}  # fmt: skip
+    obs["pointcloud/xyz"] = rng.uniform(task.pcd_xyz_min, task.pcd_xyz_max, (points, 3)).astype(np.float32)
+    obs["pointcloud/rgb"] = rng.integers(0, 256, (points, 3), dtype=np.uint8)
+    return obs
+
+
 def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict:
-    # As the server and Policy do: the sampler's parameter-only constants computed once per checkpoint.
-    params = jax.block_until_ready(diffusion.prepare_inference(cfg, raw_params))
-    obs = networks.fake_obs(cfg, 1, jax.random.PRNGKey(1))
-    frame0 = {k: v[:, 0] for k, v in obs.items()}
-    frame1 = {k: v[:, 1] for k, v in obs.items()}
-    history = jax.block_until_ready(diffusion.encode_step(cfg, params, frame0)[:, None])
-    # Keys split into separate arrays before timing: indexing one inside the loop is a device op per call.
-    keys = iter(list(jax.random.split(jax.random.PRNGKey(2), 10 * n + 100)))
-
-    def server_step(p: dict = params) -> None:
-        actions, _ = diffusion.infer_step(cfg, p, history, frame1, next(keys))
-        jax.block_until_ready(actions)
-
+    task = layout.REFERENCE_TASKS["put_items_onto_shelves"]
+    engine = Engine(Bundle(raw_params, cfg, NormStats.reference(task)), max_points=cfg.num_points)
+    rng = np.random.default_rng(0)
+    frame0, frame1 = (
+        validate_observation(raw_observation(rng, task, cfg.num_points), engine.spec) for _ in "01"
+    )
+    m = cloud_bucket(frame1, engine.point_buckets)
+    # Keys drawn before timing, as a session's generator gives them.
+    keys = iter(np.random.default_rng(2).integers(0, 2**32, (10 * n + 100, 1, 2), dtype=np.uint32))
     t = time.perf_counter()
+    first = engine.run("observe", [frame0], engine.fresh_states(1), next(keys), m)
+    log(f"engine compiled in {time.perf_counter() - t:.1f} s")
+    history = (first.tokens, first.count)
+
+    def server_step() -> None:
+        engine.run("infer", [frame1], history, next(keys), m)
+
     server_step()
-    log(f"infer_step compiled in {time.perf_counter() - t:.1f} s")
-    tokens = jax.block_until_ready(networks.tokenize(cfg, params, obs))
+    # The same step program with the constants computed inside each call (the plain params).
+    raw = batch_observations([frame1], engine.spec.modality, m, 1)
+    norm_keys = next(keys)
+    normalized = jax.block_until_ready(jax.jit(engine.core.normalize)(raw, norm_keys))
+    state = PolicyState(*history)
+    unprepared = jax.jit(engine.core.act_normalized)
+
+    def unprepared_step() -> None:
+        jax.block_until_ready(unprepared(raw_params, state, normalized, next(keys)))
+
+    unprepared_step()
+    obs = networks.fake_obs(cfg, 1, jax.random.PRNGKey(1))
+    tokens = jax.block_until_ready(networks.tokenize(cfg, raw_params, obs))
+    step1 = {k: v[:, 1] for k, v in obs.items()}
+    encode = jax.jit(networks.tokenize, static_argnums=0)
+    jkeys = iter(list(jax.random.split(jax.random.PRNGKey(2), 10 * n + 100)))  # split before timing
+    c = engine.constants
     times = interleaved_ms(
         {
             "infer": (server_step, n),
-            "unprepared": (lambda: server_step(raw_params), max(n // 2, 10)),
-            "full": (lambda: jax.block_until_ready(diffusion.sample(cfg, params, obs, next(keys))), n // 2),
-            "enc": (lambda: jax.block_until_ready(diffusion.encode_step(cfg, params, frame1)), n // 2),
+            "unprepared": (unprepared_step, max(n // 2, 10)),
+            "full": (
+                lambda: jax.block_until_ready(diffusion.sample(cfg, raw_params, obs, next(jkeys))),
+                n // 2,
+            ),
+            "enc": (lambda: jax.block_until_ready(encode(cfg, raw_params, step1)), n // 2),
             "dec": (
-                lambda: jax.block_until_ready(diffusion.sample_from_tokens(cfg, params, tokens, next(keys))),
+                lambda: jax.block_until_ready(
+                    diffusion.sample_from_tokens(cfg, raw_params, tokens, next(jkeys), c)
+                ),
                 n // 2,
             ),
         }
     )
-    infer, unprepared, full, enc, dec = (times[k] for k in ("infer", "unprepared", "full", "enc", "dec"))
+    infer, unprep, full, enc, dec = (times[k] for k in ("infer", "unprepared", "full", "enc", "dec"))
     return {
         "infer_p50_ms": float(np.median(infer)),
         "infer_p90_ms": float(np.percentile(infer, 90)),
         "infer_calls": int(n),
-        "infer_unprepared_p50_ms": float(np.median(unprepared)),
+        "infer_unprepared_p50_ms": float(np.median(unprep)),
         "infer_full_window_p50_ms": float(np.median(full)),
         "encode_step_p50_ms": float(np.median(enc)),
         "sample_from_tokens_p50_ms": float(np.median(dec)),

@@ -14,16 +14,15 @@ Entry points (``cfg`` is a static, hashable ``ModelConfig``):
   * ``sample(cfg, params, obs, key) -> (B, T_a, 21)``: actions of the newest obs step.
   * ``sample_all_steps(cfg, params, obs, key) -> (B, T_c, T_a, 21)``: every decoded step (validation);
     ``l1_metrics`` computes the reference's validation L1 from it.
-  * token cache for the policy/server: ``encode_step(cfg, params, obs_step) -> (B, F, E)`` encodes one
-    step; ``sample_from_tokens(cfg, params, tokens, key)`` samples from a (B, T_o, F, E) window;
-    ``infer_step(cfg, params, history, obs_step, key) -> (actions, history)`` does both with a
-    (B, T_o − 1, F, E) history of earlier steps' tokens. The GPT is causal, so earlier steps' tokens never
-    depend on later ones, and re-running the tiny GPT on cached tokens equals encoding the whole window.
-  * ``prepare_inference(cfg, params)``: the params plus the sampler's parameter-only constants, computed
-    once per checkpoint; every sampler above accepts either.
+  * ``sample_from_tokens(cfg, params, tokens, key)`` samples from a (B, T_o, F, E) token window: the
+    sampler of ``brs_jax.policy``'s token cache (the GPT is causal, so earlier steps' tokens never depend on
+    later ones, and re-running the tiny GPT on cached tokens equals encoding the whole window).
+  * ``sampler_constants(cfg, params) -> SamplerConstants``: the sampler's parameter-only parts, which a
+    process that samples many times from one checkpoint computes once (``brs_jax.policy``) and passes to
+    ``denoise`` / ``sample_from_tokens``; without them they are computed inside each call.
 
 Initial noise is drawn per obs step from ``fold_in(key, steps_back)`` (0 = newest) as one (B, T_a, 21) array
-split into the parts, so ``sample``, ``sample_all_steps`` and the token-cache path give the same newest
+split into the parts, so ``sample``, ``sample_all_steps`` and ``sample_from_tokens`` give the same newest
 chunk for the same key.
 """
 
@@ -31,7 +30,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -236,39 +235,40 @@ def loss(
 # --- sampling ------------------------------------------------------------------------------------------
 
 
-SAMPLER_CONSTANTS = "sampler_constants"  # the params key of prepare_inference's precomputed sampler parts
-
-
-def sampler_constants(cfg: ModelConfig, params: Params) -> Params:
-    """The sampler's parameter-only parts: per head, ``networks.film_parts`` at the S DDIM timesteps (the
+class SamplerConstants(NamedTuple):
+    """The sampler's parameter-only parts, per head: ``networks.film_parts`` at the S DDIM timesteps (the
     timestep MLP and the timestep half of every FiLM, (S, 1, 2C), and the FiLM kernels' condition rows)."""
+
+    films: dict[str, Params]
+
+
+def sampler_constants(cfg: ModelConfig, params: Params) -> SamplerConstants:
+    """The :class:`SamplerConstants` of ``params``: computed once per checkpoint they save 1–2 ms of a ~20 ms
+    batch-1 step on the 2-core CPU (``docs/model.md``); the same functions compute them, only earlier."""
     ts = jnp.asarray(ddim_timesteps(cfg.num_train_timesteps, cfg.num_inference_steps), jnp.float32)
     out = {}
     for name, _ in cfg.head_parts:
         p = params["heads"][name]
         out[name] = film_parts(p, unet_time_features(cfg, p, ts)[:, None, :])
-    return out
+    return SamplerConstants(out)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def prepare_inference(cfg: ModelConfig, params: Params) -> Params:
-    """``params`` plus their :func:`sampler_constants` under ``SAMPLER_CONSTANTS``, for a server or robot
-    process that samples many times from one checkpoint: the samplers then skip that work (1–2 ms of a
-    ~20 ms batch-1 ``infer_step`` on the 2-core CPU, ``docs/model.md``). Same actions as the plain params
-    (the same functions compute the constants, only earlier). Training never sees the extra key."""
-    return {**params, SAMPLER_CONSTANTS: sampler_constants(cfg, params)}
-
-
-def denoise(cfg: ModelConfig, params: Params, cond: jax.Array, noise: dict[str, jax.Array]) -> jax.Array:
+def denoise(
+    cfg: ModelConfig,
+    params: Params,
+    cond: jax.Array,
+    noise: dict[str, jax.Array],
+    constants: SamplerConstants | None = None,
+) -> jax.Array:
     """The autoregressive DDIM sampler from conditioning vectors (N, E) and initial noise per part
-    (N, T_a, A_p): each part runs all DDIM steps in one ``lax.scan``; returns (N, T_a, 21). Uses the
-    precomputed constants of :func:`prepare_inference` when ``params`` carry them."""
+    (N, T_a, A_p): each part runs all DDIM steps in one ``lax.scan``; returns (N, T_a, 21). ``constants``:
+    precomputed :func:`sampler_constants` (else computed here)."""
     coefs = jnp.asarray(ddim_coefficients(cfg.num_train_timesteps, cfg.num_inference_steps))
-    constants = params.get(SAMPLER_CONSTANTS) or sampler_constants(cfg, params)
+    films_of = (sampler_constants(cfg, params) if constants is None else constants).films
     upstream: list[jax.Array] = []
     for name, _ in cfg.head_parts:
         p = params["heads"][name]
-        films = films_from_parts(constants[name], global_cond(cond, upstream)[None])  # leaves (S, N, 2C)
+        films = films_from_parts(films_of[name], global_cond(cond, upstream)[None])  # leaves (S, N, 2C)
 
         def step(x: jax.Array, xs: tuple, p: Params = p) -> tuple[jax.Array, None]:
             film, coef = xs
@@ -285,9 +285,15 @@ def _noise(cfg: ModelConfig, key: jax.Array, batch: int, steps_back: int) -> dic
     return {name: x[..., sl] for name, sl in _part_slices(cfg)}
 
 
-def _sample_newest(cfg: ModelConfig, params: Params, tokens: jax.Array, key: jax.Array) -> jax.Array:
+def _sample_newest(
+    cfg: ModelConfig,
+    params: Params,
+    tokens: jax.Array,
+    key: jax.Array,
+    constants: SamplerConstants | None = None,
+) -> jax.Array:
     cond = condition(cfg, params, tokens, newest_only=True)[:, 0]
-    return denoise(cfg, params, cond, _noise(cfg, key, cond.shape[0], 0))
+    return denoise(cfg, params, cond, _noise(cfg, key, cond.shape[0], 0), constants)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -312,25 +318,15 @@ def sample_all_steps(
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def encode_step(cfg: ModelConfig, params: Params, obs_step: dict[str, jax.Array]) -> jax.Array:
-    """Tokens (B, F, E) of one observation step (``obs`` without the T axis: prop (B, 21), xyz (B, N, 3)…)."""
-    return tokenize(cfg, params, obs_step)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def sample_from_tokens(cfg: ModelConfig, params: Params, tokens: jax.Array, key: jax.Array) -> jax.Array:
+def sample_from_tokens(
+    cfg: ModelConfig,
+    params: Params,
+    tokens: jax.Array,
+    key: jax.Array,
+    constants: SamplerConstants | None = None,
+) -> jax.Array:
     """Actions (B, T_a, 21) for the newest step of a (B, T_o, F, E) token window."""
-    return _sample_newest(cfg, params, tokens, key)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def infer_step(
-    cfg: ModelConfig, params: Params, history: jax.Array, obs_step: dict[str, jax.Array], key: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """The server path: encode only the newest step, append it to the (B, T_o − 1, F, E) ``history`` of
-    earlier tokens, sample. Returns (actions (B, T_a, 21), the history for the next call)."""
-    tokens = jnp.concatenate([history, tokenize(cfg, params, obs_step)[:, None]], axis=1)
-    return _sample_newest(cfg, params, tokens, key), tokens[:, 1:]
+    return _sample_newest(cfg, params, tokens, key, constants)
 
 
 def l1_metrics(

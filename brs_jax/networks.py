@@ -533,7 +533,7 @@ def film_parts(params: Params, time_features: jax.Array) -> Params:
     Mish acting elementwise, into a timestep part and the kernel rows of the condition part.
 
     Both depend on the parameters only (and the timesteps), so the sampler can compute them once per
-    checkpoint (``diffusion.prepare_inference``) instead of once per call.
+    checkpoint (``diffusion.sampler_constants``) instead of once per call.
     """
     dsed = time_features.shape[-1]
     parts: Params = {}

@@ -1,6 +1,10 @@
-"""The physical ranges of the R1's proprioception: what the server and :class:`~brs_jax.policy.Policy` accept
-in a raw observation (``protocol.validate_observation``) and what ``brs_jax.data verify`` expects of
-recorded joint states and actions. Built from ``layout``'s limits; numpy only.
+"""The raw-observation contract (``docs/architecture.md`` §1) shared by :mod:`brs_jax.policy`, the server and
+the hardware process: :class:`ObsSpec` (what one step must hold for a model) and
+:func:`validate_observation` (its check, naming the field it rejects, and the canonical form). numpy only.
+
+The physical ranges of the R1's proprioception (``PHYSICAL_RANGES``) are what a raw observation must lie in
+and what ``brs_jax.data verify`` expects of recorded joint states and actions. Built from ``layout``'s
+limits.
 
 The ranges are the limits widened by a margin. They reject readings no R1 can produce (a glitch, degrees
 sent as radians, garbage such as 2e38), never a real one: encoders read a few hundredths of a radian past
@@ -14,14 +18,19 @@ from __future__ import annotations
 
 import dataclasses
 import types
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
 from brs_jax import layout
+from brs_jax_client.protocol import BAD_OBSERVATION, ProtocolError, brief
 
 JOINT_MARGIN_RAD = 0.2
 BASE_VEL_MARGIN = 0.5  # a fraction of layout.BASE_VEL_LIMIT
 GRIPPER_MARGIN_MM = 10.0
+MAX_ARM_COLUMNS = 64  # arms may carry extra columns (the reference reads the first 6)
+_FLOATS = ("float16", "float32", "float64")  # the wire's float dtypes, accepted and converted to float32
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -88,3 +97,160 @@ PHYSICAL_RANGES: types.MappingProxyType[str, Range] = types.MappingProxyType(
         "qpos/right_gripper": _STROKE,
     }
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class ObsSpec:
+    """What one raw observation step must hold for a model: proprioception always; the point cloud
+    (≤ ``max_points`` points) or the goal (``goal_dim``), depending on the modality."""
+
+    modality: str  # "pointcloud" or "goal"
+    max_points: int = layout.NUM_POINTS
+    goal_dim: int = 3
+
+    def __post_init__(self) -> None:
+        if self.modality not in ("pointcloud", "goal"):
+            raise ValueError(f"ObsSpec.modality must be 'pointcloud' or 'goal', got {self.modality!r}")
+
+    @property
+    def required(self) -> tuple[str, ...]:
+        extra = (
+            (layout.POINTCLOUD_XYZ, layout.POINTCLOUD_RGB)
+            if self.modality == "pointcloud"
+            else (layout.GOAL,)
+        )
+        return (*layout.PROP_KEYS, *extra)
+
+    @property
+    def allowed(self) -> tuple[str, ...]:
+        return (*self.required, layout.POINTCLOUD_MASK) if self.modality == "pointcloud" else self.required
+
+    def describe(self) -> dict[str, dict[str, Any]]:
+        """Per key: shape (``M`` = points, ``K`` ≥ 6 columns), dtype and whether it is required."""
+        out: dict[str, dict[str, Any]] = {}
+        for k in layout.PROP_KEYS:
+            width = layout.PROP_DIMS[k]
+            shape = ["K"] if k in ("qpos/left_arm", "qpos/right_arm") else ([] if width == 1 else [width])
+            out[k] = {"shape": shape, "dtype": "float32", "required": True}
+        if self.modality == "pointcloud":
+            out[layout.POINTCLOUD_XYZ] = {"shape": ["M", 3], "dtype": "float32", "required": True}
+            out[layout.POINTCLOUD_RGB] = {"shape": ["M", 3], "dtype": "uint8", "required": True}
+            out[layout.POINTCLOUD_MASK] = {"shape": ["M"], "dtype": "bool", "required": False}
+        else:
+            out[layout.GOAL] = {"shape": [self.goal_dim], "dtype": "float32", "required": True}
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"modality": self.modality, "max_points": self.max_points, "goal_dim": self.goal_dim,
+                "keys": self.describe()}  # fmt: skip
+
+
+def _float(field: str, a: np.ndarray, shape_text: str) -> np.ndarray:
+    if a.dtype.name not in _FLOATS:
+        raise ProtocolError(
+            BAD_OBSERVATION, field, f"expected float32 {shape_text}, got {a.dtype.name} {tuple(a.shape)}"
+        )
+    a = a.astype(np.float32, copy=False)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        first = np.unravel_index(int(np.argmax(bad)), a.shape) if a.ndim else ()
+        raise ProtocolError(
+            BAD_OBSERVATION, field, f"{int(bad.sum())} non-finite value(s) (NaN/inf), first at index "
+            f"{tuple(int(i) for i in first)}; send only finite numbers (drop invalid points from the cloud)"
+        )  # fmt: skip
+    return a
+
+
+def _in_range(field: str, key: str, a: np.ndarray) -> np.ndarray:
+    """``a`` if every value lies in the key's physical range (``observation.PHYSICAL_RANGES``), else the
+    error naming the key, the first bad value and the range."""
+    r = PHYSICAL_RANGES[key]
+    bad = r.outside(a)
+    if bad is not None:
+        count, index, value = bad
+        raise ProtocolError(
+            BAD_OBSERVATION, field, f"{count} value(s) outside the robot's range; {value:.6g} at index {index} "
+            f"is not in {r.bounds(index)}; check the units and the joint order"
+        )  # fmt: skip
+    return a
+
+
+def validate_observation(raw: Mapping[str, Any], spec: ObsSpec) -> dict[str, np.ndarray]:
+    """Check one raw observation step (§1) and return it in canonical form: float32 (float16/64 are
+    converted), arms cut to 6 columns, grippers as () scalars, the cloud's mask as bool. Proprioception
+    must lie in the robot's physical ranges (``observation.PHYSICAL_RANGES``). Raises :class:`ProtocolError`
+    naming the key (``obs/<key>``), what was expected and what came."""
+    if not isinstance(raw, Mapping):
+        raise ProtocolError(BAD_OBSERVATION, "obs", f"expected a dict of arrays, got {type(raw).__name__}")
+    unknown = sorted(str(k) for k in raw if k not in spec.allowed)
+    if unknown:
+        raise ProtocolError(
+            BAD_OBSERVATION,
+            f"obs/{unknown[0][:60]}",
+            f"unknown key(s) {brief(unknown)}; expected {list(spec.allowed)}",
+        )
+    missing = [k for k in spec.required if k not in raw]
+    if missing:
+        raise ProtocolError(BAD_OBSERVATION, f"obs/{missing[0]}", f"missing key(s) {missing}")
+    out: dict[str, np.ndarray] = {}
+    for k in layout.PROP_KEYS:
+        field, a = f"obs/{k}", np.asarray(raw[k])
+        width = layout.PROP_DIMS[k]
+        if k in ("qpos/left_arm", "qpos/right_arm"):
+            if a.ndim != 1 or not 6 <= a.shape[0] <= MAX_ARM_COLUMNS:
+                raise ProtocolError(
+                    BAD_OBSERVATION, field, f"expected float32 of shape (K,) with 6 ≤ K ≤ {MAX_ARM_COLUMNS} "
+                    f"(the first 6 are used), got {a.dtype.name} {tuple(a.shape)}"
+                )  # fmt: skip
+            out[k] = _in_range(field, k, _float(field, a[:6], "(6,)"))
+        elif width == 1:
+            if a.shape not in ((), (1,)):
+                raise ProtocolError(
+                    BAD_OBSERVATION,
+                    field,
+                    f"expected a float32 scalar (stroke in mm), got {a.dtype.name} {tuple(a.shape)}",
+                )
+            out[k] = _in_range(field, k, _float(field, a.reshape(()), "()"))
+        else:
+            if a.shape != (width,):
+                raise ProtocolError(
+                    BAD_OBSERVATION,
+                    field,
+                    f"expected float32 of shape ({width},), got {a.dtype.name} {tuple(a.shape)}",
+                )
+            out[k] = _in_range(field, k, _float(field, a, f"({width},)"))
+    if spec.modality == "goal":
+        a = np.asarray(raw[layout.GOAL])
+        if a.shape != (spec.goal_dim,):
+            raise ProtocolError(
+                BAD_OBSERVATION,
+                "obs/goal",
+                f"expected float32 of shape ({spec.goal_dim},), got {a.dtype.name} {tuple(a.shape)}",
+            )
+        out[layout.GOAL] = _float("obs/goal", a, f"({spec.goal_dim},)")
+        return out
+    xyz = np.asarray(raw[layout.POINTCLOUD_XYZ])
+    f_xyz = f"obs/{layout.POINTCLOUD_XYZ}"
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.shape[0] > spec.max_points:
+        raise ProtocolError(
+            BAD_OBSERVATION, f_xyz, f"expected float32 of shape (M, 3) with M ≤ {spec.max_points}, "
+            f"got {xyz.dtype.name} {tuple(xyz.shape)}"
+        )  # fmt: skip
+    m = xyz.shape[0]
+    out[layout.POINTCLOUD_XYZ] = _float(f_xyz, xyz, f"(M, 3) with M ≤ {spec.max_points}")
+    rgb = np.asarray(raw[layout.POINTCLOUD_RGB])
+    if rgb.dtype != np.uint8 or rgb.shape != (m, 3):
+        raise ProtocolError(
+            BAD_OBSERVATION, f"obs/{layout.POINTCLOUD_RGB}",
+            f"expected uint8 of shape ({m}, 3) (one colour per point of pointcloud/xyz), got {rgb.dtype.name} {tuple(rgb.shape)}",
+        )  # fmt: skip
+    out[layout.POINTCLOUD_RGB] = rgb
+    if layout.POINTCLOUD_MASK in raw:
+        mask = np.asarray(raw[layout.POINTCLOUD_MASK])
+        if mask.dtype != np.bool_ or mask.shape != (m,):
+            raise ProtocolError(
+                BAD_OBSERVATION, f"obs/{layout.POINTCLOUD_MASK}",
+                f"expected bool of shape ({m},) (True = real point), got {mask.dtype.name} {tuple(mask.shape)}",
+            )  # fmt: skip
+        out[layout.POINTCLOUD_MASK] = mask
+    return out

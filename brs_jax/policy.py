@@ -1,7 +1,7 @@
-"""The one bridge from raw observations (``docs/architecture.md`` §1) to action chunks, used by the inference
-server, the simulated evaluation and the hardware process alike.
+"""The one bridge from a bundle and raw observations (``docs/architecture.md`` §1) to action chunks, used by
+the inference server, the simulated evaluation and the hardware process alike.
 
-Two layers:
+Three layers, all built from a bundle by :meth:`PolicyCore.from_bundle`:
 
 * :class:`PolicyCore` — pure, jittable, vmappable functions over ``(params, state, raw_obs, keys)`` with a
   leading batch axis B: normalise proprioception (``NormStats.normalize_prop``), the point cloud
@@ -9,10 +9,19 @@ Two layers:
   (``NormStats.normalize_goal``); encode only the newest step; keep the previous T_o − 1 steps' tokens in
   the :class:`PolicyState`; sample; return the normalised (B, T_a, 21) chunk and its un-normalised parts.
   No host callbacks, so they run inside ``lax.scan`` over a batch of environments; :meth:`PolicyCore.reset`
-  clears the history of the environments that ended.
-* :class:`Policy` — a host-side wrapper of a :class:`~brs_jax.checkpoint.Bundle` with one episode's history:
-  ``act(raw_obs) -> {part: (T_a, d)}`` and ``reset()``; raw observations are validated first
-  (:func:`brs_jax.protocol.validate_observation`), so bad input fails with the field's name.
+  clears the history of the environments that ended. :meth:`PolicyCore.prepare` computes the sampler's
+  parameter-only constants once per checkpoint (``diffusion.sampler_constants``), a typed structure passed
+  beside the params.
+* :class:`Engine` — the bundle's prepared params and the core's programs compiled ahead of time for each
+  (batch bucket, cloud bucket); ``run`` takes a batch of validated numpy observations and the sessions'
+  histories and returns numpy. The server (``brs_jax.serve``) batches its clients through one.
+* :class:`Policy` — one episode on this host over a batch-1 :class:`Engine`: ``act(raw_obs) -> {part:
+  (T_a, d)}`` and ``reset()``; raw observations are validated first
+  (:func:`brs_jax.observation.validate_observation`), so bad input fails with the field's name.
+
+The evaluator (``brs_jax.evaluate``) calls the core inside its jitted rollout with the plain params, so the
+constants are computed inside that program (as they always were there: its recorded tables stay
+bit-identical); the engine passes them precomputed.
 
 Episode start: the reference fills its T_o = 2 history with two consecutive reads 0.1 s apart before the
 first inference (``wbvima_spec.md`` e.1). Here :meth:`Policy.observe` pushes a read without sampling, so
@@ -30,18 +39,24 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-from collections.abc import Mapping
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from brs_jax import diffusion, layout, networks, protocol
+from brs_jax import diffusion, layout, networks
 from brs_jax.checkpoint import Bundle, load_bundle
+from brs_jax.diffusion import SamplerConstants
 from brs_jax.networks import ModelConfig, Params
 from brs_jax.normalize import NormStats
+from brs_jax.observation import ObsSpec, validate_observation
 from brs_jax.pointnet import preprocess_pointcloud
+
+log = logging.getLogger("brs_jax.policy")
 
 POINTCLOUD_KEY_SALT = 0x5043  # fold_in constant of the downsampling key ("PC"); the sampler folds 0, 1, 2
 MAX_POINTS_FACTOR = 4  # default largest accepted cloud: 4 × the model's N points
@@ -112,10 +127,10 @@ class PolicyCore:
     def history_len(self) -> int:
         return self.model.obs_window - 1
 
-    def obs_spec(self, max_points: int | None = None) -> protocol.ObsSpec:
+    def obs_spec(self, max_points: int | None = None) -> ObsSpec:
         """The raw-observation contract of this model (clouds of at most ``max_points`` points)."""
         n = self.model.num_points
-        return protocol.ObsSpec(
+        return ObsSpec(
             self.model.obs_modality,
             max_points=n * MAX_POINTS_FACTOR if max_points is None else max_points,
             goal_dim=self.model.goal_dim,
@@ -141,6 +156,11 @@ class PolicyCore:
             jnp.where(w[:, None, None, None], 0.0, state.tokens).astype(state.tokens.dtype),
             jnp.where(w, 0, state.count).astype(state.count.dtype),
         )
+
+    def prepare(self, params: Params) -> SamplerConstants:
+        """The sampler's parameter-only constants of ``params``, for a process that samples many times from
+        one checkpoint (:class:`Engine`); the same functions compute them, only once."""
+        return _prepare(self.model, params)
 
     # --- normalisation --------------------------------------------------------------------------------
     def normalize(self, raw: Mapping[str, jax.Array], keys: jax.Array) -> dict[str, jax.Array]:
@@ -190,13 +210,19 @@ class PolicyCore:
         return self._advance(self._window(params, state, obs), state)
 
     def act_normalized(
-        self, params: Params, state: PolicyState, obs: Mapping[str, jax.Array], keys: jax.Array
+        self,
+        params: Params,
+        state: PolicyState,
+        obs: Mapping[str, jax.Array],
+        keys: jax.Array,
+        constants: SamplerConstants | None = None,
     ) -> tuple[ActionChunk, PolicyState]:
-        """Push a normalised step and sample each element's chunk with its own key."""
+        """Push a normalised step and sample each element's chunk with its own key (``constants``:
+        :meth:`prepare`'s, else computed here)."""
         window = self._window(params, state, obs)
 
         def one(w: jax.Array, k: jax.Array) -> jax.Array:
-            return diffusion.sample_from_tokens(self.model, params, w[None], k)[0]
+            return diffusion.sample_from_tokens(self.model, params, w[None], k, constants)[0]
 
         actions = jax.vmap(one)(window, keys)
         chunk = ActionChunk(actions, self.norm_stats.unnormalize_actions(actions))
@@ -277,10 +303,173 @@ def key_data(key: Any) -> np.ndarray:
     return data
 
 
+def dummy_observation(spec: ObsSpec) -> dict[str, np.ndarray]:
+    """A valid all-zero observation of ``spec`` (compilation and warm-up inputs)."""
+    obs: dict[str, np.ndarray] = {k: np.zeros(() if layout.PROP_DIMS[k] == 1 else (layout.PROP_DIMS[k],), np.float32)
+                                  for k in layout.PROP_KEYS}  # fmt: skip
+    if spec.modality == "goal":
+        obs[layout.GOAL] = np.zeros((spec.goal_dim,), np.float32)
+    else:
+        obs[layout.POINTCLOUD_XYZ] = np.zeros((1, 3), np.float32)
+        obs[layout.POINTCLOUD_RGB] = np.zeros((1, 3), np.uint8)
+    return validate_observation(obs, spec)
+
+
+# --- compiled programs ----------------------------------------------------------------------------------
+_prepare = jax.jit(diffusion.sampler_constants, static_argnums=0)
+
+
+def _abstract(x: Any) -> jax.ShapeDtypeStruct:
+    return x if isinstance(x, jax.ShapeDtypeStruct) else jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x))
+
+
 @functools.cache
-def _jitted(core: PolicyCore, method: str) -> Any:
-    """One jitted function per (equal) core and method, shared by every Policy of that model."""
-    return jax.jit(getattr(core, method))
+def _executable(core: PolicyCore, method: str, treedef: Any, specs: tuple) -> Any:
+    """``core.<method>`` compiled ahead of time for arguments of these shapes: one per (equal) core, method
+    and shapes in this process, shared by every engine of that model (tests and benchmarks build many)."""
+    return jax.jit(getattr(core, method)).lower(*jax.tree.unflatten(treedef, specs)).compile()
+
+
+@dataclasses.dataclass
+class BatchResult:
+    normalized: np.ndarray | None  # (n, T_a, 21) for infer
+    parts: dict[str, np.ndarray] | None
+    tokens: np.ndarray  # (n, T_o − 1, F, E) the sessions' new histories
+    count: np.ndarray  # (n,)
+    inference_ms: float
+    bucket: int
+
+
+class Engine:
+    """A bundle's policy compiled for every (batch bucket, cloud bucket); ``run`` takes numpy, returns numpy.
+
+    Two stages per batch, so that only the small normalisation program is compiled per cloud size:
+    ``normalize[(B, M)]`` (crop, downsample, normalise) and ``act[B]`` / ``observe[B]`` (encode the newest
+    step with the token cache, sample with the constants :meth:`PolicyCore.prepare` computed at start-up).
+    Each program compiles on first use, or all of them ahead of time with :meth:`compile_all` (the server).
+
+    The engine needs of its core only the interface of :class:`PolicyCore` (``from_bundle``, ``obs_spec``,
+    ``point_buckets``, ``init_state``, ``prepare``, ``normalize``, ``act_normalized``,
+    ``observe_normalized``), so a policy head that decodes otherwise plugs in with a core of its own.
+    """
+
+    def __init__(
+        self,
+        bundle: Bundle,
+        *,
+        batch_buckets: Sequence[int] = (1,),
+        max_points: int | None = None,
+        downsample: Literal["fps", "random"] = "fps",
+    ) -> None:
+        self.bundle = bundle
+        self.core = PolicyCore.from_bundle(bundle, downsample)
+        self.params = bundle.params
+        self.constants = jax.block_until_ready(self.core.prepare(bundle.params))
+        self.spec = self.core.obs_spec(max_points)
+        self.batch_buckets = tuple(batch_buckets)
+        self.point_buckets = self.core.point_buckets(self.spec.max_points)
+        self.compile_s: dict[str, float] = {}  # seconds per program (~0 when another engine compiled it)
+        self._dummy = dummy_observation(self.spec)
+        self._normalizers: dict[tuple[int, int], Callable] = {}
+        self._steps: dict[tuple[str, int], Callable] = {}
+
+    @classmethod
+    def load(cls, path: str, **kwargs: Any) -> Engine:
+        """An engine from a bundle directory (``brs_jax.checkpoint.load_bundle``)."""
+        return cls(load_bundle(path), **kwargs)
+
+    # --- compilation ----------------------------------------------------------------------------------
+    def _program(self, name: str, method: str, *args: Any) -> Callable:
+        flat, treedef = jax.tree.flatten(args)
+        t = time.perf_counter()
+        compiled = _executable(self.core, method, treedef, tuple(_abstract(x) for x in flat))
+        self.compile_s[name] = time.perf_counter() - t
+        log.info("compiled %s in %.1f s", name, self.compile_s[name])
+        return compiled
+
+    def _normalize(self, b: int, m: int) -> Callable:
+        if (b, m) not in self._normalizers:
+            raw = batch_observations([self._dummy], self.spec.modality, m, b)
+            self._normalizers[(b, m)] = self._program(
+                f"normalize[B={b},M={m}]", "normalize", raw, self._keys(b)
+            )
+        return self._normalizers[(b, m)]
+
+    def _step(self, kind: str, b: int) -> Callable:
+        if (kind, b) not in self._steps:
+            self._steps[(kind, b)] = self._compile_step(kind, b)
+        return self._steps[(kind, b)]
+
+    def _compile_step(self, kind: str, b: int) -> Callable:
+        state = self.core.init_state(b)
+        obs = jax.eval_shape(self.core.normalize, batch_observations([self._dummy], self.spec.modality,
+                             self.point_buckets[0], b), self._keys(b))  # fmt: skip
+        if kind == "infer":
+            args = (self.params, state, obs, self._keys(b), self.constants)
+            return self._program(f"act[B={b}]", "act_normalized", *args)
+        return self._program(f"observe[B={b}]", "observe_normalized", self.params, state, obs)
+
+    @staticmethod
+    def _keys(b: int) -> np.ndarray:
+        return np.zeros((b, 2), np.uint32)
+
+    def compile_all(self) -> Engine:
+        """Compile every program a request can need now, then run each once (first runs allocate and spin
+        up thread pools), so that serving never compiles."""
+        for b in self.batch_buckets:
+            for m in self.point_buckets:
+                self._normalize(b, m)
+            self._step("infer", b)
+            self._step("observe", b)
+        for b in self.batch_buckets:
+            for m in self.point_buckets:
+                for kind in ("infer", "observe"):
+                    self.run(kind, [self._dummy], self.fresh_states(1), self._keys(1), m, bucket=b)
+        return self
+
+    # --- running --------------------------------------------------------------------------------------
+    @property
+    def history_shape(self) -> tuple[int, ...]:
+        cfg = self.bundle.model_config
+        return (self.core.history_len, cfg.tokens_per_step, cfg.embed_dim)
+
+    def fresh_states(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((n, *self.history_shape), np.float32), np.zeros((n,), np.int32)
+
+    def run(
+        self,
+        kind: str,
+        observations: list[Mapping[str, np.ndarray]],
+        states: tuple[np.ndarray, np.ndarray],
+        keys: np.ndarray,
+        points: int,
+        *,
+        bucket: int | None = None,
+    ) -> BatchResult:
+        """One batch of ``kind`` ("infer" or "observe") for n ≤ max bucket validated observations of one
+        cloud bucket, with the sessions' states (tokens (n, …), counts (n,)) and keys (n, 2) uint32."""
+        n = len(observations)
+        b = bucket_for(n, self.batch_buckets) if bucket is None else bucket
+
+        def pad(a: np.ndarray) -> np.ndarray:
+            return a if n == b else np.concatenate([a, np.repeat(a[:1], b - n, axis=0)])
+
+        raw = batch_observations(observations, self.spec.modality, points, b)
+        tokens, count = pad(states[0]), pad(states[1])
+        keys = pad(keys)
+        normalize, step = self._normalize(b, points), self._step(kind, b)
+        t = time.perf_counter()
+        obs = normalize(raw, keys)
+        state = PolicyState(tokens, count)
+        if kind == "infer":
+            chunk, new = step(self.params, state, obs, keys, self.constants)
+            chunk, new = jax.device_get((chunk, new))
+            normalized, parts = chunk.normalized[:n], {k: v[:n] for k, v in chunk.parts.items()}
+        else:
+            new = jax.device_get(step(self.params, state, obs))
+            normalized = parts = None
+        ms = 1e3 * (time.perf_counter() - t)
+        return BatchResult(normalized, parts, np.asarray(new.tokens[:n]), np.asarray(new.count[:n]), ms, b)
 
 
 # --- the host-side policy -------------------------------------------------------------------------------
@@ -290,6 +479,7 @@ class Policy:
     ``raw_obs`` is one step of ``docs/architecture.md`` §1 (numpy). Clouds may have any number of points up
     to ``max_points`` (default 4·N); each cloud-size bucket compiles once, on first use (:meth:`warmup`
     compiles the N-point one ahead). Without a ``key`` each call draws one from the policy's seeded RNG.
+    The programs are the server's (a batch-1 :class:`Engine`).
     """
 
     def __init__(
@@ -300,16 +490,11 @@ class Policy:
         max_points: int | None = None,
         seed: int = 0,
     ) -> None:
-        self.bundle = bundle
-        self.core = PolicyCore.from_bundle(bundle, downsample)
-        self._params = diffusion.prepare_inference(bundle.model_config, bundle.params)
-        self.spec = self.core.obs_spec(max_points)
-        self.point_buckets = self.core.point_buckets(self.spec.max_points)
-        self._normalize = _jitted(self.core, "normalize")
-        self._act = _jitted(self.core, "act_normalized")
-        self._observe = _jitted(self.core, "observe_normalized")
+        self.engine = Engine(bundle, max_points=max_points, downsample=downsample)
+        self.bundle, self.core, self.spec = bundle, self.engine.core, self.engine.spec
+        self.point_buckets = self.engine.point_buckets
         self._rng = np.random.default_rng(seed)
-        self._state = self.core.init_state(1)
+        self._state = self.engine.fresh_states(1)
 
     @classmethod
     def load(cls, path: str, **kwargs: Any) -> Policy:
@@ -319,32 +504,28 @@ class Policy:
     @property
     def steps(self) -> int:
         """Observations pushed into the history this episode."""
-        return int(self._state.count[0])
+        return int(self._state[1][0])
 
     def reset(self) -> None:
         """Start a new episode (empty history)."""
-        self._state = self.core.init_state(1)
+        self._state = self.engine.fresh_states(1)
 
-    def _prepare(self, raw_obs: Mapping[str, Any], key: Any) -> tuple[dict[str, jax.Array], np.ndarray]:
-        obs = protocol.validate_observation(raw_obs, self.spec)
-        points = cloud_bucket(obs, self.point_buckets)
+    def _run(self, kind: str, raw_obs: Mapping[str, Any], key: Any) -> BatchResult:
+        obs = validate_observation(raw_obs, self.spec)
         keys = (key_data(key) if key is not None else self._rng.integers(0, 2**32, 2, dtype=np.uint32))[None]
-        batch = batch_observations([obs], self.spec.modality, points, 1)
-        return self._normalize(batch, keys), keys
+        res = self.engine.run(kind, [obs], self._state, keys, cloud_bucket(obs, self.point_buckets))
+        self._state = (res.tokens, res.count)
+        return res
 
     def observe(self, raw_obs: Mapping[str, Any], key: Any = None) -> None:
         """Push an observation into the history without sampling (the reference's first read)."""
-        obs, _ = self._prepare(raw_obs, key)
-        self._state = self._observe(self._params, self._state, obs)
+        self._run("observe", raw_obs, key)
 
     def step(self, raw_obs: Mapping[str, Any], key: Any = None) -> ActionChunk:
         """Push an observation and sample: the numpy chunk, normalised (T_a, 21) and raw parts (T_a, d)."""
-        obs, keys = self._prepare(raw_obs, key)
-        chunk, self._state = self._act(self._params, self._state, obs, keys)
-        chunk = jax.device_get(chunk)
-        return ActionChunk(
-            np.asarray(chunk.normalized[0]), {k: np.asarray(v[0]) for k, v in chunk.parts.items()}
-        )
+        res = self._run("infer", raw_obs, key)
+        assert res.normalized is not None and res.parts is not None
+        return ActionChunk(res.normalized[0], {k: v[0] for k, v in res.parts.items()})
 
     def act(self, raw_obs: Mapping[str, Any], key: Any = None) -> dict[str, np.ndarray]:
         """Push an observation and sample: the raw action parts {ACTION_KEYS: (T_a, d)}."""

@@ -4,9 +4,10 @@ The robot streams raw observations over a websocket (msgpack, raw numpy buffers:
 ``docs/deployment.md``); the server keeps each client's observation history (token cache) and answers with
 the un-normalised action chunk split by part, with timing in every reply.
 
-* **Ahead of time.** At start-up every program a request can need is compiled
-  (``jax.jit(...).lower(...).compile()``) for each batch-size bucket (default 1, 2, 4, 8) and cloud-size
-  bucket (N, 2N, … up to ``--max-points``), then run once; a request only ever calls these executables.
+* **Ahead of time.** At start-up the policy's :class:`~brs_jax.policy.Engine` compiles every program a
+  request can need (``jax.jit(...).lower(...).compile()``) for each batch-size bucket (default 1, 2, 4, 8)
+  and cloud-size bucket (N, 2N, … up to ``--max-points``), then runs each once; a request only ever calls
+  these executables. This module keeps sessions, batching across clients and I/O; it imports no model.
   The number of compilations after start-up is counted (``compiles_after_ready`` in the metadata).
 * **Batching off the I/O loop.** The asyncio loop only decodes and validates messages and sends replies; one
   worker thread takes every queued request at once (at most one per session, so a session's requests stay
@@ -40,7 +41,7 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,9 +50,8 @@ import numpy as np
 
 import brs_jax
 from brs_jax import config as config_lib
-from brs_jax import diffusion, layout, protocol
-from brs_jax.checkpoint import Bundle
-from brs_jax.policy import PolicyCore, PolicyState, batch_observations, bucket_for, cloud_bucket
+from brs_jax import layout, protocol
+from brs_jax.policy import BatchResult, Engine, cloud_bucket
 
 log = logging.getLogger("brs_jax.serve")
 
@@ -98,127 +98,6 @@ class CompileCounter:
             self.count += 1
 
 
-# --- the engine: compiled programs over numpy batches ------------------------------------------------------
-@dataclasses.dataclass
-class BatchResult:
-    normalized: np.ndarray | None  # (n, T_a, 21) for infer
-    parts: dict[str, np.ndarray] | None
-    tokens: np.ndarray  # (n, T_o − 1, F, E) the sessions' new histories
-    count: np.ndarray  # (n,)
-    inference_ms: float
-    bucket: int
-
-
-class Engine:
-    """A bundle's policy compiled for every (batch bucket, cloud bucket); ``run`` takes numpy, returns numpy.
-
-    Two stages per batch, so that only the small normalisation program is compiled per cloud size:
-    ``normalize[(B, M)]`` (crop, downsample, normalise) and ``act[B]`` / ``observe[B]`` (encode the newest
-    step with the token cache, sample).
-    """
-
-    def __init__(
-        self,
-        bundle: Bundle,
-        *,
-        batch_buckets: Sequence[int] = DEFAULT_BATCH_BUCKETS,
-        max_points: int | None = None,
-        downsample: str = "fps",
-    ) -> None:
-        self.bundle = bundle
-        # Sampler constants computed once per checkpoint (diffusion.prepare_inference), not per request.
-        self.params = diffusion.prepare_inference(bundle.model_config, bundle.params)
-        self.core = PolicyCore.from_bundle(bundle, downsample)  # type: ignore[arg-type]
-        self.spec = self.core.obs_spec(max_points)
-        self.batch_buckets = tuple(batch_buckets)
-        self.point_buckets = self.core.point_buckets(self.spec.max_points)
-        self.compile_s: dict[str, float] = {}
-        self._normalize: dict[tuple[int, int], Any] = {}
-        self._act: dict[int, Any] = {}
-        self._observe: dict[int, Any] = {}
-        dummy = self.dummy_observation()
-        for b in self.batch_buckets:
-            keys = np.zeros((b, 2), np.uint32)
-            state = jax.device_get(self.core.init_state(b))
-            for m in self.point_buckets:
-                raw = batch_observations([dummy], self.spec.modality, m, b)
-                self._normalize[(b, m)] = self._compile(
-                    f"normalize[B={b},M={m}]", self.core.normalize, raw, keys
-                )
-            obs = jax.eval_shape(self.core.normalize, raw, keys)  # the same for every cloud bucket
-            self._act[b] = self._compile(
-                f"act[B={b}]", self.core.act_normalized, self.params, state, obs, keys
-            )
-            self._observe[b] = self._compile(
-                f"observe[B={b}]", self.core.observe_normalized, self.params, state, obs
-            )
-        # Warm-up: run every executable once (first runs allocate and spin up thread pools).
-        for b in self.batch_buckets:
-            for m in self.point_buckets:
-                for kind in ("infer", "observe"):
-                    self.run(kind, [dummy], self.fresh_states(1), np.zeros((1, 2), np.uint32), m, bucket=b)
-
-    def _compile(self, name: str, fn: Callable, *args: Any) -> Any:
-        t = time.perf_counter()
-        compiled = jax.jit(fn).lower(*args).compile()
-        self.compile_s[name] = time.perf_counter() - t
-        log.info("compiled %s in %.1f s", name, self.compile_s[name])
-        return compiled
-
-    @property
-    def history_shape(self) -> tuple[int, ...]:
-        cfg = self.bundle.model_config
-        return (self.core.history_len, cfg.tokens_per_step, cfg.embed_dim)
-
-    def fresh_states(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        return np.zeros((n, *self.history_shape), np.float32), np.zeros((n,), np.int32)
-
-    def dummy_observation(self) -> dict[str, np.ndarray]:
-        """A valid all-zero observation (compilation and warm-up inputs)."""
-        obs: dict[str, np.ndarray] = {k: np.zeros(() if layout.PROP_DIMS[k] == 1 else (layout.PROP_DIMS[k],), np.float32)
-                                      for k in layout.PROP_KEYS}  # fmt: skip
-        if self.spec.modality == "goal":
-            obs[layout.GOAL] = np.zeros((self.spec.goal_dim,), np.float32)
-        else:
-            obs[layout.POINTCLOUD_XYZ] = np.zeros((1, 3), np.float32)
-            obs[layout.POINTCLOUD_RGB] = np.zeros((1, 3), np.uint8)
-        return protocol.validate_observation(obs, self.spec)
-
-    def run(
-        self,
-        kind: str,
-        observations: list[Mapping[str, np.ndarray]],
-        states: tuple[np.ndarray, np.ndarray],
-        keys: np.ndarray,
-        points: int,
-        *,
-        bucket: int | None = None,
-    ) -> BatchResult:
-        """One batch of ``kind`` ("infer" or "observe") for n ≤ max bucket validated observations of one
-        cloud bucket, with the sessions' states (tokens (n, …), counts (n,)) and keys (n, 2) uint32."""
-        n = len(observations)
-        b = bucket_for(n, self.batch_buckets) if bucket is None else bucket
-
-        def pad(a: np.ndarray) -> np.ndarray:
-            return a if n == b else np.concatenate([a, np.repeat(a[:1], b - n, axis=0)])
-
-        raw = batch_observations(observations, self.spec.modality, points, b)
-        tokens, count = pad(states[0]), pad(states[1])
-        keys = pad(keys)
-        t = time.perf_counter()
-        obs = self._normalize[(b, points)](raw, keys)
-        state = PolicyState(tokens, count)
-        if kind == "infer":
-            chunk, new = self._act[b](self.params, state, obs, keys)
-            chunk, new = jax.device_get((chunk, new))
-            normalized, parts = chunk.normalized[:n], {k: v[:n] for k, v in chunk.parts.items()}
-        else:
-            new = jax.device_get(self._observe[b](self.params, state, obs))
-            normalized = parts = None
-        ms = 1e3 * (time.perf_counter() - t)
-        return BatchResult(normalized, parts, np.asarray(new.tokens[:n]), np.asarray(new.count[:n]), ms, b)
-
-
 # --- sessions and work items ------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Session:
@@ -255,7 +134,7 @@ _STOP = object()
 
 # --- the server -------------------------------------------------------------------------------------------
 class PolicyServer:
-    """The websocket server around an :class:`Engine`; ``await server.serve(ready)`` runs it."""
+    """The websocket server around a :class:`~brs_jax.policy.Engine`; ``await server.serve(ready)`` runs it."""
 
     def __init__(
         self, engine: Engine, config: ServerConfig, compile_counter: CompileCounter | None = None
@@ -707,7 +586,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     bundle = load_bundle(args.bundle)
     engine = Engine(
         bundle, batch_buckets=config.batch_buckets, max_points=config.max_points, downsample=config.downsample
-    )
+    ).compile_all()
     log.info("compiled and warmed up %d programs in %.1f s", len(engine.compile_s), time.perf_counter() - t)
     server = PolicyServer(engine, config, counter)
 

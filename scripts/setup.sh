@@ -21,7 +21,8 @@ if [ ! -x .venv/bin/python ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
 fi
 stamp=.venv/.brs_jax_installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  .venv/bin/python -m pip install --quiet -e ".[dev]"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ packages/brs-jax-client/pyproject.toml -nt "$stamp" ]; then
+  # One command, so that the brs-jax-client requirement resolves to this checkout's package (not an index).
+  .venv/bin/python -m pip install --quiet -e packages/brs-jax-client -e ".[dev]"
   touch "$stamp"
 fi

@@ -13,7 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from brs_jax import protocol
+from brs_jax import client as client_lib
+from brs_jax import layout, protocol
 from brs_jax.client import AsyncChunkRunner, ChunkScheduler, PolicyClient, R1Robot
 from brs_jax.protocol import ProtocolError
 
@@ -25,6 +26,12 @@ def test_importing_the_client_does_not_import_jax():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_the_runners_default_rate_is_the_policy_rate():
+    # The robot-side package cannot import brs_jax.layout; its constant must agree with it.
+    assert client_lib.POLICY_HZ == layout.POLICY_HZ
+    assert client_lib.AsyncChunkRunner(None, None).hz == layout.POLICY_HZ
 
 
 # --- wire format --------------------------------------------------------------------------------------------

@@ -217,8 +217,8 @@ def test_color_is_ignored_without_use_color():
     cfg = VARIANTS["dp3"]  # use_color=False (its programs are shared with the variant test)
     params = fx.init(cfg, jax.random.PRNGKey(0))
     obs = networks.fake_obs(cfg, 2)
-    a = fx.encode_step(cfg, params, obs)  # tokenize accepts any leading shape
-    b = fx.encode_step(cfg, params, dict(obs, rgb=1.0 - obs["rgb"]))
+    a = fx.tokenize(cfg, params, obs)  # tokenize accepts any leading shape
+    b = fx.tokenize(cfg, params, dict(obs, rgb=1.0 - obs["rgb"]))
     np.testing.assert_array_equal(a, b)
     assert params["pointnet"]["linear_0"]["kernel"].shape[0] == 3
 
@@ -242,8 +242,8 @@ def test_bfloat16_pointnet_is_close_to_float32():
     cfg = dataclasses.replace(SMALL, pointnet_dtype="bfloat16")
     params = fx.init(SMALL, jax.random.PRNGKey(0))  # same parameters: the dtype is not a parameter
     obs = networks.fake_obs(SMALL, 2)
-    ref = np.asarray(fx.encode_step(SMALL, params, obs))
-    low = np.asarray(fx.encode_step(cfg, params, obs))
+    ref = np.asarray(fx.tokenize(SMALL, params, obs))
+    low = np.asarray(fx.tokenize(cfg, params, obs))
     assert low.dtype == np.float32
     err = np.abs(low[..., 1, :] - ref[..., 1, :]).max() / np.abs(ref[..., 1, :]).max()
     assert 0 < err < 2e-2  # bfloat16 really in use, and close

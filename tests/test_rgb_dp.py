@@ -88,8 +88,8 @@ def test_sampler_is_the_shared_ddim_sampler(params, batch):
     assert float(jnp.max(jnp.abs(a))) <= 1.0  # DDIM's clipped x̂0
     np.testing.assert_array_equal(rgb_dp_sample(CFG, params, obs, jax.random.key(3)), a)
     assert not np.allclose(rgb_dp_sample(CFG, params, obs, jax.random.key(4)), a)
-    prepared = diffusion.prepare_inference(CFG.diffusion, params)
-    np.testing.assert_allclose(rgb_dp_sample(CFG, prepared, obs, jax.random.key(3)), a, atol=1e-6)
+    constants = diffusion.sampler_constants(CFG.diffusion, params)
+    np.testing.assert_allclose(rgb_dp_sample(CFG, params, obs, jax.random.key(3), constants), a, atol=1e-6)
 
 
 def test_init_and_loss_are_deterministic(params, batch):

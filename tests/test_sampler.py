@@ -91,16 +91,18 @@ def test_denoising_steps_run_inside_lax_scan(model):
     assert len(scans) == len(CFG.head_parts)  # one 16-step scan per part, no unrolled Python loop
 
 
+def cached_window(cfg, params, obs: dict, steps: range) -> jax.Array:
+    """A (B, T_o, F, E) window of tokens encoded one step at a time, as ``brs_jax.policy``'s cache keeps them."""
+    return jnp.stack([fx.tokenize(cfg, params, step(obs, t)) for t in steps], axis=1)
+
+
 def test_token_cache_path_equals_full_window(model):
     params, obs = model
     key = jax.random.PRNGKey(4)
     full = fx.sample(CFG, params, obs, key)
-    history = fx.encode_step(CFG, params, step(obs, 0))[:, None]  # what the policy keeps
-    assert history.shape == (2, CFG.obs_window - 1, CFG.tokens_per_step, CFG.embed_dim)
-    cached, new_history = fx.infer_step(CFG, params, history, step(obs, 1), key)
-    np.testing.assert_allclose(cached, full, rtol=0, atol=CHAIN_TOL)
-    np.testing.assert_allclose(new_history[:, 0], fx.encode_step(CFG, params, step(obs, 1)), atol=1e-6)
-    tokens = networks.tokenize(CFG, params, obs)
+    tokens = cached_window(CFG, params, obs, range(CFG.obs_window))
+    assert tokens.shape == (2, CFG.obs_window, CFG.tokens_per_step, CFG.embed_dim)
+    np.testing.assert_allclose(tokens, networks.tokenize(CFG, params, obs), atol=1e-6)
     np.testing.assert_allclose(fx.sample_from_tokens(CFG, params, tokens, key), full, rtol=0, atol=CHAIN_TOL)
     every = fx.sample_all_steps(CFG, params, obs, key)
     assert every.shape == (2, CFG.obs_window, CFG.action_horizon, 21)
@@ -112,10 +114,11 @@ def test_rolling_history_over_an_episode(model):
     frames = networks.fake_obs(CFG, 2, jax.random.PRNGKey(7))  # two steps …
     more = networks.fake_obs(CFG, 2, jax.random.PRNGKey(8))
     episode = {k: jnp.concatenate([frames[k], more[k][:, :1]], axis=1) for k in frames}  # … three frames
-    history = fx.encode_step(CFG, params, step(episode, 0))[:, None]
     for t in (1, 2):
         key = jax.random.PRNGKey(100 + t)
-        actions, history = fx.infer_step(CFG, params, history, step(episode, t), key)
+        actions = fx.sample_from_tokens(
+            CFG, params, cached_window(CFG, params, episode, range(t - 1, t + 1)), key
+        )
         window = {k: v[:, t - 1 : t + 1] for k, v in episode.items()}
         np.testing.assert_allclose(actions, fx.sample(CFG, params, window, key), rtol=0, atol=CHAIN_TOL)
 
@@ -144,22 +147,20 @@ def test_concat_mlp_decodes_the_newest_step_with_the_same_cache_api():
     obs = networks.fake_obs(cfg, 2, jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
     assert fx.sample_all_steps(cfg, params, obs, key).shape == (2, 1, 8, 21)
-    history = fx.encode_step(cfg, params, step(obs, 0))[:, None]
-    cached, _ = fx.infer_step(cfg, params, history, step(obs, 1), key)
+    cached = fx.sample_from_tokens(cfg, params, cached_window(cfg, params, obs, range(2)), key)
     np.testing.assert_allclose(cached, fx.sample(cfg, params, obs, key), rtol=0, atol=CHAIN_TOL)
 
 
-def test_prepared_params_carry_the_sampler_constants_and_give_the_same_actions(model):
+def test_precomputed_sampler_constants_give_the_same_actions(model):
     params, obs = model
     key = jax.random.PRNGKey(12)
-    prepared = diffusion.prepare_inference(CFG, params)
-    assert diffusion.SAMPLER_CONSTANTS in prepared and diffusion.SAMPLER_CONSTANTS not in params
-    history = fx.encode_step(CFG, params, step(obs, 0))[:, None]
-    plain, _ = fx.infer_step(CFG, params, history, step(obs, 1), key)
-    fast, _ = fx.infer_step(CFG, prepared, history, step(obs, 1), key)
+    constants = diffusion.sampler_constants(CFG, params)
+    assert set(constants.films) == {name for name, _ in CFG.head_parts}
+    tokens = cached_window(CFG, params, obs, range(CFG.obs_window))
+    plain = fx.sample_from_tokens(CFG, params, tokens, key)
+    fast = fx.sample_from_tokens(CFG, params, tokens, key, constants)
     np.testing.assert_allclose(fast, plain, rtol=0, atol=CHAIN_TOL)
     # The samplers really read the constants: other timestep FiLMs give other actions.
-    consts = prepared[diffusion.SAMPLER_CONSTANTS]
-    shifted = {**prepared, diffusion.SAMPLER_CONSTANTS: jax.tree.map(lambda x: x + 0.5, consts)}
-    other, _ = fx.infer_step(CFG, shifted, history, step(obs, 1), key)
+    shifted = jax.tree.map(lambda x: x + 0.5, constants)
+    other = fx.sample_from_tokens(CFG, params, tokens, key, shifted)
     assert float(jnp.abs(other - plain).max()) > 1e-3

@@ -40,7 +40,7 @@ def _wait_idle(server: Server, timeout: float = 60.0) -> dict:
 
 def test_log_level_info_prints_the_start_up_lines(server):
     log = server.stderr.read_text()
-    assert "brs_jax.serve INFO compiled act[B=8]" in log and "compiled normalize[B=1,M=64]" in log
+    assert "brs_jax.policy INFO compiled act[B=8]" in log and "compiled normalize[B=1,M=64]" in log
     assert "brs_jax.serve INFO serving ws://" in log and "compiled and warmed up" in log
 
 

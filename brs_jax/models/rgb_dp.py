@@ -74,7 +74,7 @@ class RGBDPConfig:
     @property
     def diffusion(self) -> ModelConfig:
         """The flat-decoding ``ModelConfig`` whose UNet and scheduler fields are this config's: what
-        ``networks.unet_*`` and ``diffusion.denoise`` / ``prepare_inference`` read."""
+        ``networks.unet_*`` and ``diffusion.denoise`` / ``sampler_constants`` read."""
         return ModelConfig(
             obs_window=self.obs_window,
             action_horizon=self.action_horizon,
@@ -167,12 +167,18 @@ def loss(
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def sample(cfg: RGBDPConfig, params: Params, obs: dict[str, Any], key: jax.Array) -> jax.Array:
-    """Normalised actions (B, T_a, 21) of the newest step: the DDIM sampler of ``diffusion.denoise`` (uses
-    ``diffusion.prepare_inference(cfg.diffusion, params)``'s constants when present); one program."""
+def sample(
+    cfg: RGBDPConfig,
+    params: Params,
+    obs: dict[str, Any],
+    key: jax.Array,
+    constants: diffusion.SamplerConstants | None = None,
+) -> jax.Array:
+    """Normalised actions (B, T_a, 21) of the newest step: the DDIM sampler of ``diffusion.denoise`` (with
+    ``constants``, ``diffusion.sampler_constants(cfg.diffusion, params)``, when given); one program."""
     cond = encode(cfg, params, obs)
     x = jax.random.normal(key, (cond.shape[0], cfg.action_horizon, layout.ACTION_DIM), jnp.float32)
-    return diffusion.denoise(cfg.diffusion, params, cond, {"flat": x})
+    return diffusion.denoise(cfg.diffusion, params, cond, {"flat": x}, constants)
 
 
 def weight_decay_mask(params: Params) -> Params:
