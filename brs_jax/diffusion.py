@@ -292,8 +292,12 @@ def _sample_newest(
     key: jax.Array,
     constants: SamplerConstants | None = None,
 ) -> jax.Array:
+    """Actions (B, T_a, 21) for the newest step of a (B, T_o, F, E) token window."""
     cond = condition(cfg, params, tokens, newest_only=True)[:, 0]
     return denoise(cfg, params, cond, _noise(cfg, key, cond.shape[0], 0), constants)
+
+
+sample_from_tokens = jax.jit(_sample_newest, static_argnums=0)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -315,18 +319,6 @@ def sample_all_steps(
              for name, _ in cfg.head_parts}  # fmt: skip
     out = denoise(cfg, params, cond.reshape(b * tc, -1), noise)
     return out.reshape(b, tc, cfg.action_horizon, -1)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def sample_from_tokens(
-    cfg: ModelConfig,
-    params: Params,
-    tokens: jax.Array,
-    key: jax.Array,
-    constants: SamplerConstants | None = None,
-) -> jax.Array:
-    """Actions (B, T_a, 21) for the newest step of a (B, T_o, F, E) token window."""
-    return _sample_newest(cfg, params, tokens, key, constants)
 
 
 def l1_metrics(

@@ -1,6 +1,8 @@
 """The raw-observation contract (``docs/architecture.md`` §1) shared by :mod:`brs_jax.policy`, the server and
 the hardware process: :class:`ObsSpec` (what one step must hold for a model) and
-:func:`validate_observation` (its check, naming the field it rejects, and the canonical form). numpy only.
+:func:`validate_observation` (its check, naming the field it rejects, and the canonical form). numpy only;
+a rejected observation raises the wire format's ``ProtocolError`` (code ``bad_observation``), which the
+server sends back as is.
 
 The physical ranges of the R1's proprioception (``PHYSICAL_RANGES``) are what a raw observation must lie in
 and what ``brs_jax.data verify`` expects of recorded joint states and actions. Built from ``layout``'s

@@ -571,7 +571,6 @@ def configure_logging(level: str) -> None:
 def main(argv: Sequence[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
-    from brs_jax.checkpoint import load_bundle
     from brs_jax.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
@@ -583,9 +582,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     )  # fmt: skip
     counter = CompileCounter()
     t = time.perf_counter()
-    bundle = load_bundle(args.bundle)
-    engine = Engine(
-        bundle, batch_buckets=config.batch_buckets, max_points=config.max_points, downsample=config.downsample
+    engine = Engine.load(
+        args.bundle,
+        batch_buckets=config.batch_buckets,
+        max_points=config.max_points,
+        downsample=config.downsample,
     ).compile_all()
     log.info("compiled and warmed up %d programs in %.1f s", len(engine.compile_s), time.perf_counter() - t)
     server = PolicyServer(engine, config, counter)
