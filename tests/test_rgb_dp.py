@@ -1,5 +1,5 @@
 """RGB-DP: parameter counts (paper-sized and CPU-sized), shapes, what the loss and the condition depend on,
-the shared DDIM sampler (determinism, prepared constants), a falling loss, the policy-head dispatch."""
+the shared DDIM sampler (determinism, its sampler constants), a falling loss, the policy-head dispatch."""
 
 from __future__ import annotations
 
@@ -88,8 +88,7 @@ def test_sampler_is_the_shared_ddim_sampler(params, batch):
     assert float(jnp.max(jnp.abs(a))) <= 1.0  # DDIM's clipped x̂0
     np.testing.assert_array_equal(rgb_dp_sample(CFG, params, obs, jax.random.key(3)), a)
     assert not np.allclose(rgb_dp_sample(CFG, params, obs, jax.random.key(4)), a)
-    constants = diffusion.sampler_constants(CFG.diffusion, params)
-    np.testing.assert_allclose(rgb_dp_sample(CFG, params, obs, jax.random.key(3), constants), a, atol=1e-6)
+    assert set(diffusion.sampler_constants(CFG.diffusion, params).films) == {"flat"}  # one flat UNet head
 
 
 def test_init_and_loss_are_deterministic(params, batch):

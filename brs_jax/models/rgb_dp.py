@@ -167,18 +167,12 @@ def loss(
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def sample(
-    cfg: RGBDPConfig,
-    params: Params,
-    obs: dict[str, Any],
-    key: jax.Array,
-    constants: diffusion.SamplerConstants | None = None,
-) -> jax.Array:
-    """Normalised actions (B, T_a, 21) of the newest step: the DDIM sampler of ``diffusion.denoise`` (with
-    ``constants``, ``diffusion.sampler_constants(cfg.diffusion, params)``, when given); one program."""
+def sample(cfg: RGBDPConfig, params: Params, obs: dict[str, Any], key: jax.Array) -> jax.Array:
+    """Normalised actions (B, T_a, 21) of the newest step: the DDIM sampler of ``diffusion.denoise``; one
+    program."""
     cond = encode(cfg, params, obs)
     x = jax.random.normal(key, (cond.shape[0], cfg.action_horizon, layout.ACTION_DIM), jnp.float32)
-    return diffusion.denoise(cfg.diffusion, params, cond, {"flat": x}, constants)
+    return diffusion.denoise(cfg.diffusion, params, cond, {"flat": x})
 
 
 def weight_decay_mask(params: Params) -> Params:
