@@ -254,7 +254,6 @@ def test_hw_imports_no_model_module(graph):
     assert not bad, "hw/ imports a model module (it reaches the model through policy):\n" + "\n".join(bad)
 
 
-@pytest.mark.xfail(strict=True, reason="until h1 lands (serve.py builds the policy through policy.py)")
 def test_serve_imports_no_diffusion_or_networks(graph):
     bad = direct_violations(graph, ["brs_jax.serve"], ["brs_jax.diffusion", "brs_jax.networks"])
     assert not bad, "serve imports the model:\n" + "\n".join(bad)
@@ -265,11 +264,6 @@ def test_mjx_env_imports_nothing_of_sim(graph):
     assert not bad, "mjx_env imports the simulator:\n" + "\n".join(bad)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="until h1/h3 land (client -> hw.sim_backend -> sim.cameras -> hw.pcd_fusion -> client; "
-    "hw.fallback_input <-> hw.teleop)",
-)
 def test_no_import_cycles(graph):
     cycles = import_cycles(graph)
     assert not cycles, "import cycles:\n" + "\n".join(describe_cycle(graph, c) for c in cycles)

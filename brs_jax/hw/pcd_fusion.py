@@ -425,7 +425,7 @@ def config_from_args(args: argparse.Namespace) -> FusionConfig:
         check_policy_crop(cfg, task_cfg.xyz_min, task_cfg.xyz_max, None, source=f"task {args.task}",
                           allow_mismatch=args.allow_crop_mismatch)  # fmt: skip
     if args.policy_url is not None:
-        from brs_jax.client import PolicyClient
+        from brs_jax_client.client import PolicyClient
 
         with PolicyClient(args.policy_url) as client:
             lo, hi, n = policy_crop(client.metadata())
