@@ -22,6 +22,10 @@ OBS_WINDOW = 2  # T_o
 ACTION_HORIZON = 8  # T_a
 NUM_POINTS = 4096
 
+# --- cameras -----------------------------------------------------------------------------------------
+# The R1's three ZED cameras, in the order the reference's recorder, fusion node and image baselines use.
+CAMERAS = ("head", "left_wrist", "right_wrist")
+
 # --- actions -----------------------------------------------------------------------------------------
 # Order of the 21-d action vector, as `action_keys` in the reference (`DiffusionModule` concatenation).
 ACTION_KEYS: tuple[str, ...] = (

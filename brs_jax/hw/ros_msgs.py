@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from brs_jax import layout
+
 # The R1's topics (Galaxea SDK v1.0.4 via brs-ctrl) and their types.
 ARM_TARGET = {
     "left": "/motion_target/target_joint_state_arm_left",
@@ -30,7 +32,7 @@ ODOMETRY = "/camera/odom/sample"
 FUSED_POINTCLOUD = "/r1_jetson/fused_pcd"
 FUSED_FRAME = "base_link"  # the reference's label of its base-COM frame cloud (hardware_spec d)
 # The ZED driver's clouds that the fusion reads (brs-ctrl jetson/pcd_fusion.py; multicam_single_nodelet.launch).
-ZED_CAMERAS = ("head", "left_wrist", "right_wrist")
+ZED_CAMERAS = layout.CAMERAS
 ZED_POINTCLOUD = {
     cam: f"/zed_multi_cams/zed2_{cam}/zed_nodelet_{cam}/point_cloud/cloud_registered" for cam in ZED_CAMERAS
 }

@@ -41,7 +41,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import layers, layout, networks
-from brs_jax.hw.ros_msgs import ZED_CAMERAS
 from brs_jax.layers import Params, ParamSpec, dense
 from brs_jax.models import resnet
 from brs_jax.models.resnet import ResNetConfig, image_key
@@ -52,7 +51,7 @@ from brs_jax.networks import ModelConfig
 class ACTConfig:
     """Static ACT description; defaults are Zhao et al.'s recommended values."""
 
-    cameras: tuple[str, ...] = ZED_CAMERAS
+    cameras: tuple[str, ...] = layout.CAMERAS
     image_size: tuple[int, int] = (224, 224)  # (H, W) of fake_obs; any size ≥ 32 runs
     obs_window: int = 1  # ACT reads the current observation; a longer window's newest step is used
     chunk_size: int = 100  # k, ACT's num_queries

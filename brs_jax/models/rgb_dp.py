@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 
 from brs_jax import diffusion, layers, layout, networks
-from brs_jax.hw.ros_msgs import ZED_CAMERAS
 from brs_jax.layers import Params
 from brs_jax.models import resnet
 from brs_jax.models.resnet import ResNetConfig, image_key
@@ -44,7 +43,7 @@ class RGBDPConfig:
     proprio MLP depth 2 and UNet kernel 5 / 8 groups / step embedding 128, ``configs/wbvima.py``) where it
     says "same as DP3"."""
 
-    cameras: tuple[str, ...] = ZED_CAMERAS
+    cameras: tuple[str, ...] = layout.CAMERAS
     image_size: tuple[int, int] = (224, 224)  # (H, W) of fake_obs; the encoders take any size ≥ 32
     obs_window: int = layout.OBS_WINDOW  # T_o
     action_horizon: int = layout.ACTION_HORIZON  # T_a
