@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.ERROR)  # orbax's read-only notices, once per checkpoint
     out = Path(args.out) if args.out else Path(args.workdir) / "learning_curve"
     try:
         result = learning_curve(
