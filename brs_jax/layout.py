@@ -93,6 +93,20 @@ POINTCLOUD_XYZ = "pointcloud/xyz"  # (N, 3) float32, metres
 POINTCLOUD_RGB = "pointcloud/rgb"  # (N, 3) uint8
 POINTCLOUD_MASK = "pointcloud/mask"  # (N,) bool, True = real point (optional)
 GOAL = "goal"  # (3,) float32, used by state-based tasks (wipe_table) instead of the point cloud
+# Camera images (opt-in, for the image baselines): the R1's three ZED cameras; one step's raw image of a camera
+# is ``rgb/<camera>`` (H, W, 3) uint8, and the model input made of it is ``image/<camera>`` (float in [0, 1]).
+CAMERAS: tuple[str, ...] = ("head", "left_wrist", "right_wrist")
+
+
+def rgb_key(camera: str) -> str:
+    """The raw observation key of a camera's image: ``rgb/<camera>``, (H, W, 3) uint8."""
+    return f"rgb/{camera}"
+
+
+def image_key(camera: str) -> str:
+    """The model input key of a camera's images: ``image/<camera>``, (B, T_o, H, W, 3) float in [0, 1]."""
+    return f"image/{camera}"
+
 
 # --- joint limits (rad), equal to the URDF and to the reference's normalisation constants -------------
 TORSO_LOW = (-1.1345, -2.7925, -2.0944, -3.0543)

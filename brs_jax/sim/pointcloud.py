@@ -10,6 +10,11 @@ ranges; colors are flat (no texture or lighting); optional Gaussian depth noise.
 
 The result follows the recorded layout: (N, 3) float32 metres, (N, 3) uint8, (N,) bool mask, with the
 slots of missed or cropped rays zeroed and masked out (the Jetson node's output has at most N points).
+
+Camera images (opt-in, ``PointCloudConfig.rgb_cameras``): a camera's ray grid is a pinhole image, one ray
+through each pixel centre (the intrinsics of ``cameras.Intrinsics.of``), so its W × H image is the same cast
+read as pixels: the first surface's flat colour, black where a ray hits nothing. Images cost no extra
+rays; ``rgb/<camera>`` (H, W, 3) uint8 joins the observation, and the cloud stays bit-identical.
 """
 
 from __future__ import annotations
@@ -63,9 +68,19 @@ class PointCloudConfig:
     num_points: int = 4096  # N of the observation (the reference's 4096)
     downsample: Literal["random", "fps"] = "random"  # only used when more rays than num_points
     depth_noise: float = 0.0  # std of Gaussian noise on each ray's distance (m)
+    # Cameras (of layout.CAMERAS) whose image of the ray grid is observed as rgb/<camera>; () = none.
+    rgb_cameras: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.rgb_cameras if c not in layout.CAMERAS]
+        if unknown or len(set(self.rgb_cameras)) != len(self.rgb_cameras):
+            raise ValueError(
+                f"PointCloudConfig.rgb_cameras={self.rgb_cameras}: expected distinct names of {layout.CAMERAS}"
+            )
 
     @property
     def cameras(self) -> tuple[CameraSpec, ...]:
+        """The cameras in the order of ``layout.CAMERAS``."""
         return default_cameras(self.head_rays, self.wrist_rays)
 
     @property
@@ -102,19 +117,31 @@ class PointCloudSensor:
         self.geom_rgb = np.clip(np.round(rgba[:, :3] * 255), 0, 255).astype(np.uint8)
         self.base_site = model.site("base_link").id
 
-    def world_points(
-        self, m: mjx.Model, d: mjx.Data, rng: jax.Array
-    ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """All cameras' hits in the world frame: xyz (M, 3), rgb (M, 3) uint8, valid (M,) bool."""
-        xyzs, rgbs, valids = [], [], []
-        keys = jax.random.split(rng, len(self.cameras))
-        for cam, dirs, site, excl, key in zip(self.cameras, self.dirs, self.sites, self.exclude, keys):
+    def _cast(self, m: mjx.Model, d: mjx.Data) -> list[tuple[jax.Array, jax.Array, jax.Array, jax.Array]]:
+        """Per camera: the ray origin (3,), world ray directions (H*W, 3), hit distances and geoms (H*W,)."""
+        out = []
+        for dirs, site, excl in zip(self.dirs, self.sites, self.exclude):
             origin = d.site_xpos[site]
             rot = d.site_xmat[site].reshape(3, 3)
             world_dirs = jnp.asarray(dirs) @ rot.T
             dist, geom = jax.vmap(lambda v, o=origin, e=excl: mjx.ray(m, d, o, v, RAY_GROUPS, True, e))(
                 world_dirs
             )
+            out.append((origin, world_dirs, dist, geom))
+        return out
+
+    def world_points(
+        self, m: mjx.Model, d: mjx.Data, rng: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """All cameras' hits in the world frame: xyz (M, 3), rgb (M, 3) uint8, valid (M,) bool."""
+        return self._points(self._cast(m, d), rng)
+
+    def _points(
+        self, cast: list[tuple[jax.Array, ...]], rng: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        xyzs, rgbs, valids = [], [], []
+        keys = jax.random.split(rng, len(self.cameras))
+        for cam, dirs, (origin, world_dirs, dist, geom), key in zip(self.cameras, self.dirs, cast, keys):
             if self.cfg.depth_noise > 0:
                 dist = dist + self.cfg.depth_noise * jax.random.normal(key, dist.shape)
             depth = dist * jnp.asarray(dirs[:, 0])  # along the optical axis, as the ZED reports it
@@ -124,10 +151,22 @@ class PointCloudSensor:
             valids.append(valid)
         return jnp.concatenate(xyzs), jnp.concatenate(rgbs), jnp.concatenate(valids)
 
+    def _images(self, cast: list[tuple[jax.Array, ...]]) -> dict[str, jax.Array]:
+        """``rgb/<camera>`` (H, W, 3) uint8 of the configured cameras: each pixel the colour of the first
+        surface its ray hits (at any distance, as a camera sees), black where it hits nothing."""
+        out = {}
+        for name, cam, (_, _, _, geom) in zip(layout.CAMERAS, self.cameras, cast):
+            if name in self.cfg.rgb_cameras:
+                rgb = jnp.where((geom >= 0)[:, None], jnp.asarray(self.geom_rgb)[jnp.maximum(geom, 0)], 0)
+                out[layout.rgb_key(name)] = rgb.astype(jnp.uint8).reshape(cam.height, cam.width, 3)
+        return out
+
     def __call__(self, m: mjx.Model, d: mjx.Data, rng: jax.Array) -> dict[str, jax.Array]:
-        """The observation's point cloud: base-COM frame, cropped, N points with mask, pads zeroed."""
+        """The observation's point cloud: base-COM frame, cropped, N points with mask, pads zeroed; and the
+        images of ``cfg.rgb_cameras``."""
         k_ray, k_sample = jax.random.split(rng)
-        xyz, rgb, valid = self.world_points(m, d, k_ray)
+        cast = self._cast(m, d)
+        xyz, rgb, valid = self._points(cast, k_ray)
         p, rot = d.site_xpos[self.base_site], d.site_xmat[self.base_site].reshape(3, 3)
         xyz = r1.to_base_com((xyz - p) @ rot)
         keep = valid & pointcloud_ops.crop_mask(xyz, self.xyz_min, self.xyz_max)
@@ -145,4 +184,5 @@ class PointCloudSensor:
             keep = jnp.pad(keep, (0, pad))
         xyz = jnp.where(keep[:, None], xyz, 0.0).astype(jnp.float32)
         rgb = jnp.where(keep[:, None], rgb, 0).astype(jnp.uint8)
-        return {layout.POINTCLOUD_XYZ: xyz, layout.POINTCLOUD_RGB: rgb, layout.POINTCLOUD_MASK: keep}
+        cloud = {layout.POINTCLOUD_XYZ: xyz, layout.POINTCLOUD_RGB: rgb, layout.POINTCLOUD_MASK: keep}
+        return {**cloud, **self._images(cast)}
