@@ -6,6 +6,9 @@ Prints one JSON line:
   native_steps_per_s       physics steps/s of ``mujoco.rollout`` (2 threads, batch 256)
   ratio_mjx_to_native      mjx_steps_per_s at the largest batch / native_steps_per_s
   pointcloud_ms_per_env    the point-cloud observation (ray casting + crop), per environment
+  rgb_ms_per_env           what the camera images (``pointcloud.rgb_cameras``: all three cameras) add to it, per
+                           environment: the sensor with images on minus off, timed interleaved (median of the
+                           paired differences), at the point cloud's batch
   mjx_floor_steps_per_s    the largest batch again with contacts off / every constraint off: the bound
                            that contact and solver tuning cannot beat (``--skip-floors`` to leave out)
 plus the task, the physics settings and the machine's load. Every number is a median over repeats after a
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 import platform
@@ -36,7 +40,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx, rollout
 
-from brs_jax import config, mjx_env, sim
+from brs_jax import config, layout, mjx_env, sim
 from brs_jax.compile_cache import enable_compilation_cache
 
 
@@ -137,12 +141,25 @@ def bench_native(env, batch: int, steps: int, repeats: int, threads: int) -> flo
     return batch * steps / float(np.median(times))
 
 
-def bench_pointcloud(env, batch: int, repeats: int) -> float:
+def _sensor_fn(env):
+    return jax.jit(jax.vmap(lambda s, k: env.sensor(env.episode_model(s.info["task"]), s.data, k)))
+
+
+def bench_pointcloud(env, batch: int, repeats: int) -> tuple[float, float]:
+    """ms per environment of the sensor without images, and what images of every camera add to it (the
+    same states and keys; on and off timed in turn, the median of the paired differences)."""
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(2), batch))
-    fn = jax.jit(jax.vmap(lambda s, k: env.sensor(env.episode_model(s.info["task"]), s.data, k)))
+    pc = env.config.pointcloud
+    on_cfg = dataclasses.replace(env.config, pointcloud=dataclasses.replace(pc, rgb_cameras=layout.CAMERAS))
+    off, on = _sensor_fn(env), _sensor_fn(sim.make(env.name, on_cfg))
     keys = jax.random.split(jax.random.key(3), batch)
-    jax.block_until_ready(fn(states, keys))
-    return 1000.0 * _median_time(lambda: fn(states, keys), repeats) / batch
+    jax.block_until_ready((off(states, keys), on(states, keys)))
+    t_off, t_on = [], []
+    for _ in range(5 * repeats):  # many short pairs: the difference is small beside the load's noise
+        t_off.append(_median_time(lambda: off(states, keys), 1))
+        t_on.append(_median_time(lambda: on(states, keys), 1))
+    diff = np.median(np.asarray(t_on) - np.asarray(t_off))
+    return 1000.0 * float(np.median(t_off)) / batch, 1000.0 * float(diff) / batch
 
 
 def main() -> None:
@@ -182,7 +199,7 @@ def main() -> None:
         dsbl = mujoco.mjtDisableBit
         for name, flag in (("no_contacts", dsbl.mjDSBL_CONTACT), ("no_constraints", dsbl.mjDSBL_CONSTRAINT)):
             floors[name], _ = bench_physics(env, max(batches), args.physics_steps, args.repeats, int(flag))
-    pc_ms = bench_pointcloud(env, 16, args.repeats) if args.task == "put_box_on_shelf" else None
+    pc_ms, rgb_ms = bench_pointcloud(env, 16, args.repeats) if hasattr(env, "sensor") else (None, None)
     out = {
         "bench": "sim",
         "task": args.task,
@@ -198,6 +215,10 @@ def main() -> None:
         "ratio_floor_to_native": {k: round(v / native, 3) for k, v in floors.items()},
         "pointcloud_ms_per_env": None if pc_ms is None else round(pc_ms, 3),
         "pointcloud_rays": env.config.pointcloud.num_rays if pc_ms is not None else None,
+        "rgb_ms_per_env": None if rgb_ms is None else round(rgb_ms, 3),
+        "rgb_sizes": None
+        if rgb_ms is None
+        else {n: [c.width, c.height] for n, c in zip(layout.CAMERAS, env.config.pointcloud.cameras)},
         "compile_s": {k: round(v, 1) for k, v in compile_s.items()},
         "physics": config.to_dict(env.physics),
         "model": {
