@@ -1,4 +1,4 @@
-"""Normalisation of actions and proprioception: the one implementation used by training, the simulator,
+"""Normalisation of actions, proprioception and camera images: the one implementation used by training, the simulator,
 evaluation and the inference server.
 
 The statistics live in a versioned, self-describing :class:`NormStats` that is written as JSON next to every
@@ -295,6 +295,24 @@ class NormStats:
         if self.goal is None:
             raise NormStatsError("these NormStats have no goal normalisation (a point-cloud task?)")
         return self.goal.normalize(goal)
+
+
+_INV_255 = np.float32(1.0 / 255.0)
+
+
+def normalize_image(images: Any, name: str = "images") -> Any:
+    """Camera images (..., H, W, 3) → the model's input: uint8 (0–255) divided by 255 to float32 in [0, 1]
+    (torchvision's ``ToTensor``); float images are taken as already in [0, 1]. The one image preprocessing of
+    the training loader, the policy (evaluation and the server) and the image encoders; numpy in, numpy out,
+    jax in, jax out, the same values: a product with 1/255 (XLA turns a division by a constant into that
+    product, numpy does not, so a division would differ by an ulp between the loader and the policy)."""
+    xp = _xp(images)
+    x = xp.asarray(images)
+    if x.dtype == np.uint8:
+        return x.astype(np.float32) * _INV_255
+    if xp.issubdtype(x.dtype, np.floating):
+        return x.astype(np.float32)
+    raise ValueError(f"{name}: expected uint8 (0..255) or float in [0, 1] images, got dtype {x.dtype}")
 
 
 def _concat(fields: Mapping[str, FieldNorm], keys: tuple[str, ...], raw: Mapping[str, Any], what: str) -> Any:

@@ -104,15 +104,19 @@ PHYSICAL_RANGES: types.MappingProxyType[str, Range] = types.MappingProxyType(
 @dataclasses.dataclass(frozen=True)
 class ObsSpec:
     """What one raw observation step must hold for a model: proprioception always; the point cloud
-    (≤ ``max_points`` points) or the goal (``goal_dim``), depending on the modality."""
+    (≤ ``max_points`` points) or the goal (``goal_dim``), depending on the modality; and the image
+    ``rgb/<camera>`` (H, W, 3) uint8 of each of ``cameras``."""
 
     modality: str  # "pointcloud" or "goal"
     max_points: int = layout.NUM_POINTS
     goal_dim: int = 3
+    cameras: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.modality not in ("pointcloud", "goal"):
             raise ValueError(f"ObsSpec.modality must be 'pointcloud' or 'goal', got {self.modality!r}")
+        if any(c not in layout.CAMERAS for c in self.cameras):
+            raise ValueError(f"ObsSpec.cameras={self.cameras}: expected names of {layout.CAMERAS}")
 
     @property
     def required(self) -> tuple[str, ...]:
@@ -121,7 +125,7 @@ class ObsSpec:
             if self.modality == "pointcloud"
             else (layout.GOAL,)
         )
-        return (*layout.PROP_KEYS, *extra)
+        return (*layout.PROP_KEYS, *extra, *(layout.rgb_key(c) for c in self.cameras))
 
     @property
     def allowed(self) -> tuple[str, ...]:
@@ -140,11 +144,14 @@ class ObsSpec:
             out[layout.POINTCLOUD_MASK] = {"shape": ["M"], "dtype": "bool", "required": False}
         else:
             out[layout.GOAL] = {"shape": [self.goal_dim], "dtype": "float32", "required": True}
+        for c in self.cameras:
+            out[layout.rgb_key(c)] = {"shape": ["H", "W", 3], "dtype": "uint8", "required": True}
         return out
 
     def to_dict(self) -> dict[str, Any]:
+        extra = {"cameras": list(self.cameras)} if self.cameras else {}
         return {"modality": self.modality, "max_points": self.max_points, "goal_dim": self.goal_dim,
-                "keys": self.describe()}  # fmt: skip
+                **extra, "keys": self.describe()}  # fmt: skip
 
 
 def _float(field: str, a: np.ndarray, shape_text: str) -> np.ndarray:
@@ -221,6 +228,14 @@ def validate_observation(raw: Mapping[str, Any], spec: ObsSpec) -> dict[str, np.
                     f"expected float32 of shape ({width},), got {a.dtype.name} {tuple(a.shape)}",
                 )
             out[k] = _in_range(field, k, _float(field, a, f"({width},)"))
+    for c in spec.cameras:
+        key = layout.rgb_key(c)
+        img = np.asarray(raw[key])
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+            raise ProtocolError(
+                BAD_OBSERVATION, f"obs/{key}", f"expected uint8 of shape (H, W, 3), got {img.dtype.name} {tuple(img.shape)}"
+            )  # fmt: skip
+        out[key] = img
     if spec.modality == "goal":
         a = np.asarray(raw[layout.GOAL])
         if a.shape != (spec.goal_dim,):

@@ -52,7 +52,7 @@ from brs_jax import diffusion, layout, networks
 from brs_jax.checkpoint import Bundle, load_bundle
 from brs_jax.diffusion import SamplerConstants
 from brs_jax.networks import ModelConfig, Params
-from brs_jax.normalize import NormStats
+from brs_jax.normalize import NormStats, normalize_image
 from brs_jax.observation import ObsSpec, validate_observation
 from brs_jax.pointcloud_ops import preprocess_pointcloud
 
@@ -91,6 +91,8 @@ class PolicyCore:
     model: ModelConfig
     norm_stats: NormStats
     downsample: Literal["fps", "random"] = "fps"
+    # Cameras whose raw images rgb/<camera> the model reads, as image/<camera> (normalize.normalize_image).
+    cameras: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.downsample not in ("fps", "random"):
@@ -113,6 +115,7 @@ class PolicyCore:
         return (
             self.model,
             self.downsample,
+            self.cameras,
             json.dumps(self.norm_stats.to_dict(), sort_keys=True, default=str),
         )
 
@@ -134,6 +137,7 @@ class PolicyCore:
             self.model.obs_modality,
             max_points=n * MAX_POINTS_FACTOR if max_points is None else max_points,
             goal_dim=self.model.goal_dim,
+            cameras=self.cameras,
         )
 
     def point_buckets(self, max_points: int) -> tuple[int, ...]:
@@ -165,10 +169,12 @@ class PolicyCore:
     # --- normalisation --------------------------------------------------------------------------------
     def normalize(self, raw: Mapping[str, jax.Array], keys: jax.Array) -> dict[str, jax.Array]:
         """Raw observations (B, …) → one normalised model step: prop (B, 21) and xyz/rgb (B, N, 3) or goal
-        (B, G) (``docs/architecture.md`` §2 without the T axis). ``keys`` (B,) are used only by random
-        downsampling."""
+        (B, G) (``docs/architecture.md`` §2 without the T axis), and ``image/<camera>`` (B, H, W, 3) of
+        ``cameras``. ``keys`` (B,) are used only by random downsampling."""
         ns, cfg = self.norm_stats, self.model
         out = {"prop": ns.normalize_prop({k: raw[k] for k in layout.PROP_KEYS})}
+        for c in self.cameras:
+            out[layout.image_key(c)] = normalize_image(raw[layout.rgb_key(c)], layout.rgb_key(c))
         if cfg.obs_modality == "goal":
             out["goal"] = ns.normalize_goal(raw[layout.GOAL])
             return out

@@ -101,3 +101,49 @@ def test_ray_cast_images_are_the_flat_renders_of_the_same_cameras(env_on, states
         assert ray.shape == gl.shape
         same = np.all(np.abs(ray - gl) <= 1, -1)  # the GL pipeline rounds colours by up to one level
         assert np.mean(same) >= 0.95, (cam, np.mean(same))  # the rest: edge pixels, rasterised vs ray
+
+
+def test_a_tiny_collection_stores_the_images_and_the_loader_and_policy_preprocess_them_alike(
+    env_on, tmp_path
+):
+    import h5py
+
+    from brs_jax.data import DataConfig, TrainLoader, keys
+    from brs_jax.networks import ModelConfig
+    from brs_jax.normalize import normalize_image
+    from brs_jax.policy import PolicyCore
+    from brs_jax.sim import collect
+
+    ro, _ = collect.ExpertRunner.build(env_on).run(np.arange(2), max_steps=6)
+    episodes, attrs, _ = collect.select_episodes(ro, keep_failures=True)
+    path = tmp_path / "images.h5"
+    collect.write_demos(env_on, path, episodes, attrs, 0.0)
+    with h5py.File(path, "r") as f:
+        for b in range(2):
+            for cam in layout.CAMERAS:
+                img = f[f"demo_{b}"][keys.rgb_image(cam)]
+                assert img.dtype == np.uint8 and img.shape == (6, *ro.obs[layout.rgb_key(cam)].shape[2:])
+                np.testing.assert_array_equal(img[()], ro.obs[layout.rgb_key(cam)][:, b])
+
+    cfg = DataConfig(paths=(str(path),), cameras=("head", "left_wrist"), val_fraction=0.0, num_points=512,
+                     cache_dir=str(tmp_path / "cache"), progress=False)  # fmt: skip
+    with TrainLoader(cfg, batch_size=4) as loader:
+        obs = loader.batch(0)["obs"]
+    assert set(obs) == {"prop", "xyz", "rgb", "image/head", "image/left_wrist"}
+    head = obs["image/head"]
+    assert head.shape == (4, 2, 40, 64, 3) and head.dtype == np.float32
+    assert obs["image/left_wrist"].shape == (4, 2, 16, 24, 3)
+    assert head.min() >= 0.0 and head.max() <= 1.0 and len(np.unique(head)) > 3
+
+    # Each batch image is one recorded frame, preprocessed bit for bit as the policy preprocesses that frame.
+    raw = ro.obs[layout.rgb_key("head")].reshape(-1, 40, 64, 3)  # (T * B) frames
+    core = PolicyCore(ModelConfig(num_points=512), env_on.norm_stats, cameras=("head",))
+    policy_in = jax.jit(core.normalize)
+    for img in head.reshape(-1, 40, 64, 3):
+        frame = raw[np.flatnonzero([np.array_equal(np.round(img * 255), r) for r in raw])[0]]
+        np.testing.assert_array_equal(img, normalize_image(frame))
+        one = {k: v[:1, 0] for k, v in ro.obs.items()} | {layout.rgb_key("head"): frame[None]}
+        np.testing.assert_array_equal(img, np.asarray(policy_in(one, jax.random.split(jax.random.key(0), 1))
+                                                      [layout.image_key("head")][0]))  # fmt: skip
+    levels = np.arange(256, dtype=np.uint8)
+    np.testing.assert_array_equal(normalize_image(levels), np.asarray(jax.jit(normalize_image)(levels)))

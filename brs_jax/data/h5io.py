@@ -290,6 +290,21 @@ def read_episode(ref: EpisodeRef, names: Sequence[str] | None = None) -> Episode
         return out
 
 
+def read_rgb(ref: EpisodeRef, camera: str) -> np.ndarray:
+    """A camera's images of the episode, ``obs/rgb/<camera>/img``: (T, H, W, 3) uint8, checked."""
+    key = keys.rgb_image(camera)
+    with h5py.File(ref.path, "r") as f:
+        g = open_group(f, ref)
+        if key not in g:
+            raise DataError(f"{ref.name}: missing key {key!r} (the images of camera {camera!r})")
+        x = read_values(g, key)
+    if x.dtype != np.uint8 or x.ndim != 4 or x.shape[0] != ref.length or x.shape[-1] != 3:
+        raise DataError(
+            f"{ref.name}: {key!r} expected uint8 of shape ({ref.length}, H, W, 3), found {x.dtype} {x.shape}"
+        )
+    return x
+
+
 def read_attrs(path: str | os.PathLike, group: str = "") -> dict[str, Any]:
     """Attributes of the root (``group=""``) or of a demo group, as plain Python/numpy values."""
     path = os.fspath(path)

@@ -39,7 +39,7 @@ ATTR_POSTPROCESS = "brs_jax_postprocess"
 # --- observation keys ---------------------------------------------------------------------------------
 ARM_PARTS = ("left_arm", "right_arm", "torso")
 GRIPPER_SIDES = ("left_gripper", "right_gripper")
-CAMERAS = ("head", "left_wrist", "right_wrist")
+CAMERAS = layout.CAMERAS
 JOINT_STATE_FIELDS = ("joint_position", "joint_velocity", "joint_effort", "seq", "stamp")
 GRIPPER_STATE_FIELDS = ("gripper_position", "gripper_velocity", "gripper_effort", "seq", "stamp")
 

@@ -1,6 +1,8 @@
 """The training loader: reference windows (``windows.py``) over a dataset held as normalised low-dimensional
 arrays in RAM plus the point-cloud cache (``cache.py``), served as numpy batches in the layout of
-``docs/architecture.md`` §2.
+``docs/architecture.md`` §2. With ``DataConfig.cameras`` the batches also carry each camera's images,
+``image/<camera>`` (B, T_o, H, W, 3) float32 in [0, 1]: ``obs/rgb/<camera>/img`` held as uint8 in RAM and
+put through ``normalize.normalize_image``, the preprocessing of the policy too.
 
 Unlike the reference sampler (spec a.5) every window is drawn once per epoch in a shuffled order, validation
 episodes are held out, and ``batch(step)`` is a pure function of (seed, step): epoch = step // steps_per_epoch,
@@ -21,13 +23,13 @@ import numpy as np
 
 from brs_jax import layout
 from brs_jax.data.cache import PointCloudCache, open_or_build
-from brs_jax.data.h5io import DataError, EpisodeRef, expand_paths, list_episodes
+from brs_jax.data.h5io import DataError, EpisodeRef, expand_paths, list_episodes, read_rgb
 from brs_jax.data.lowdim import LowDim, read_lowdim
 from brs_jax.data.stats import check_goal_width, norm_stats_from_lowdim
 from brs_jax.data.taskspec import resolve_task_spec
 from brs_jax.data.verify import raise_on_errors, verify_files
 from brs_jax.data.windows import episode_offsets, gather_actions, window_index, window_steps
-from brs_jax.normalize import NormStats
+from brs_jax.normalize import NormStats, normalize_image
 
 # Distinct random streams derived from the one seed (SeedSequence entropy words).
 _SPLIT_SALT = 0x5B117
@@ -50,6 +52,7 @@ class DataConfig:
     prefetch: int = 4  # batches prepared ahead by iterate()
     pcd_dtype: Literal["float16", "float32"] = "float16"  # dtype of obs.xyz / obs.rgb in batches
     progress: bool = True  # progress bar while building the cache
+    cameras: tuple[str, ...] = ()  # cameras (layout.CAMERAS) whose images the batches carry; () = none
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +155,7 @@ class TrainLoader:
             )
         elif self._goal is None:
             raise DataError(f"{files[0]}: episodes have neither point clouds nor 'obs/goal'")
+        self.images = {cam: self._read_images(cam) for cam in cfg.cameras}
         self._perm_lock = threading.Lock()
         self._perm: tuple[int, np.ndarray] | None = None
 
@@ -164,6 +168,18 @@ class TrainLoader:
         if all(ep.goal is not None for ep in lowdim):
             goal = np.concatenate([st.normalize_goal(ep.goal) for ep in lowdim]).astype(np.float32)
         return prop, actions, goal
+
+    def _read_images(self, camera: str) -> np.ndarray:
+        """(S, H, W, 3) uint8: the camera's images of every episode, in the order of the step index."""
+        if camera not in layout.CAMERAS:
+            raise DataError(
+                f"DataConfig.cameras: unknown camera {camera!r}; expected names of {layout.CAMERAS}"
+            )
+        images = [read_rgb(r, camera) for r in self.episodes]
+        sizes = {r.name: x.shape[1:3] for r, x in zip(self.episodes, images)}
+        if len(set(sizes.values())) > 1:
+            raise DataError(f"camera {camera!r}: episodes disagree on the image size (H, W): {sizes}")
+        return np.concatenate(images)
 
     # --- public API ---------------------------------------------------------------------------------------
     @property
@@ -209,6 +225,8 @@ class TrainLoader:
             obs["goal"] = self._goal[obs_idx]
         if self.pointclouds is not None:
             obs["xyz"], obs["rgb"] = self._gather_points(obs_idx, step)
+        for cam, images in self.images.items():
+            obs[layout.image_key(cam)] = normalize_image(images[obs_idx], layout.image_key(cam))
         return {"obs": obs, "actions": gather_actions(self._actions, act_idx, mask), "pad_mask": mask}
 
     def _gather_points(self, obs_idx: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:

@@ -41,18 +41,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import layers, layout, networks
-from brs_jax.hw.ros_msgs import ZED_CAMERAS
 from brs_jax.layers import Params, ParamSpec, dense
+from brs_jax.layout import image_key
 from brs_jax.models import resnet
-from brs_jax.models.resnet import ResNetConfig, image_key
+from brs_jax.models.resnet import ResNetConfig
 from brs_jax.networks import ModelConfig
+from brs_jax.normalize import normalize_image
 
 
 @dataclasses.dataclass(frozen=True)
 class ACTConfig:
     """Static ACT description; defaults are Zhao et al.'s recommended values."""
 
-    cameras: tuple[str, ...] = ZED_CAMERAS
+    cameras: tuple[str, ...] = layout.CAMERAS
     image_size: tuple[int, int] = (224, 224)  # (H, W) of fake_obs; any size ≥ 32 runs
     obs_window: int = 1  # ACT reads the current observation; a longer window's newest step is used
     chunk_size: int = 100  # k, ACT's num_queries
@@ -298,9 +299,7 @@ def image_features(cfg: ACTConfig, params: Params, obs_step: dict[str, Any]) -> 
     sizes = {image_key(c): tuple(jnp.shape(obs_step[image_key(c)])) for c in cfg.cameras}
     if len(set(sizes.values())) > 1:
         raise ValueError(f"ACT's cameras share one backbone pass and need one image shape, got {sizes}")
-    images = jnp.stack(
-        [resnet.to_unit_float(obs_step[image_key(c)], image_key(c)) for c in cfg.cameras], axis=1
-    )
+    images = jnp.stack([normalize_image(obs_step[image_key(c)], image_key(c)) for c in cfg.cameras], axis=1)
     return resnet.feature_map(cfg.resnet, params["backbone"], images)
 
 

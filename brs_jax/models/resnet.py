@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from brs_jax import layout
 from brs_jax.convert import ConvertError, strip_prefix
 from brs_jax.layers import (
     Params,
@@ -45,6 +46,7 @@ from brs_jax.layers import (
     param_shapes,
     torch_dense_specs,
 )
+from brs_jax.normalize import normalize_image
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -129,24 +131,6 @@ def init(cfg: ResNetConfig, key: jax.Array) -> Params:
     return materialize(param_specs(cfg), key)
 
 
-def to_unit_float(images: jax.Array, name: str = "images") -> jax.Array:
-    """uint8 (0–255) → float32 in [0, 1]; float images are taken as already in [0, 1]."""
-    dtype = jnp.asarray(images).dtype
-    if dtype == jnp.uint8:
-        return jnp.asarray(images, jnp.float32) / 255.0
-    if jnp.issubdtype(dtype, jnp.floating):
-        return jnp.asarray(images, jnp.float32)
-    raise ValueError(f"{name}: expected uint8 (0..255) or float in [0, 1] images, got dtype {dtype}")
-
-
-IMAGE_PREFIX = "image/"
-
-
-def image_key(camera: str) -> str:
-    """The observation key of a camera's images: ``image/<camera>``, (B, T_o, H, W, 3)."""
-    return IMAGE_PREFIX + camera
-
-
 def fake_image_obs(
     cameras: tuple[str, ...],
     image_size: tuple[int, int],
@@ -161,7 +145,9 @@ def fake_image_obs(
     lead = (batch_size, steps)
     obs = {"prop": jnp.asarray(rng.uniform(-1.0, 1.0, (*lead, prop_dim)), jnp.float32)}
     for cam in cameras:
-        obs[image_key(cam)] = jnp.asarray(rng.integers(0, 256, (*lead, *image_size, 3), dtype=np.uint8))
+        obs[layout.image_key(cam)] = jnp.asarray(
+            rng.integers(0, 256, (*lead, *image_size, 3), dtype=np.uint8)
+        )
     return obs
 
 
@@ -187,7 +173,7 @@ def _block(cfg: ResNetConfig, p: Params, x: jax.Array, stride: int) -> jax.Array
 def feature_map(cfg: ResNetConfig, params: Params, images: jax.Array) -> jax.Array:
     """Images (..., H, W, 3) → the last stage's features (..., ⌈H/32⌉, ⌈W/32⌉, feature_dim) for
     ResNet-18 (each stride-2 layer maps a length L to ⌊(L − 1)/2⌋ + 1)."""
-    x = to_unit_float(images)
+    x = jnp.asarray(normalize_image(images))
     lead, (h, w, c) = x.shape[:-3], x.shape[-3:]
     if c != 3:
         raise ValueError(f"images: expected (..., H, W, 3) RGB, got shape {x.shape}")

@@ -31,11 +31,12 @@ import jax
 import jax.numpy as jnp
 
 from brs_jax import diffusion, layers, layout, networks
-from brs_jax.hw.ros_msgs import ZED_CAMERAS
 from brs_jax.layers import Params
+from brs_jax.layout import image_key
 from brs_jax.models import resnet
-from brs_jax.models.resnet import ResNetConfig, image_key
+from brs_jax.models.resnet import ResNetConfig
 from brs_jax.networks import ModelConfig
+from brs_jax.normalize import normalize_image
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +45,7 @@ class RGBDPConfig:
     proprio MLP depth 2 and UNet kernel 5 / 8 groups / step embedding 128, ``configs/wbvima.py``) where it
     says "same as DP3"."""
 
-    cameras: tuple[str, ...] = ZED_CAMERAS
+    cameras: tuple[str, ...] = layout.CAMERAS
     image_size: tuple[int, int] = (224, 224)  # (H, W) of fake_obs; the encoders take any size ≥ 32
     obs_window: int = layout.OBS_WINDOW  # T_o
     action_horizon: int = layout.ACTION_HORIZON  # T_a
@@ -122,7 +123,7 @@ def _images(cfg: RGBDPConfig, obs: dict[str, Any], cam: str) -> jax.Array:
         raise KeyError(
             f"observation key {key!r} missing (RGBDPConfig.cameras={cfg.cameras}; got {sorted(obs)})"
         )
-    return resnet.to_unit_float(obs[key], key)
+    return normalize_image(obs[key], key)
 
 
 def encode(cfg: RGBDPConfig, params: Params, obs: dict[str, Any]) -> jax.Array:

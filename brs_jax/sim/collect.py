@@ -6,7 +6,8 @@ Batches of environments run the task's expert (``experts.py``, looked up in ``re
 same programs the tests and the renderer use); each episode is cut at its first ``done`` (success, or the
 horizon) and written with ``brs_jax.data.write_training_file``: the keys of ``brs_jax.data.keys`` (what the reference trainer reads),
 robot units (gripper strokes 0-100 mm, actions as the commands R1Interface would publish), the point cloud
-as the Jetson node publishes it (or ``obs/goal`` for a state-based task), and the task's ``TaskSpec`` as JSON in
+as the Jetson node publishes it (or ``obs/goal`` for a state-based task), the camera images of a task
+with ``pointcloud.rgb_cameras`` (``obs/rgb/<camera>/img`` (T, H, W, 3) uint8, as the reference recorder), and the task's ``TaskSpec`` as JSON in
 the root attribute ``brs_jax_task_spec``, so ``brs_jax.data`` derives the same normalisation as the simulator.
 Only successful episodes are kept unless ``--keep-failures``.
 """
@@ -177,6 +178,9 @@ def training_episode(ro: Rollouts, b: int, n: int) -> dict[str, np.ndarray]:
         ep[keys.PCD_XYZ] = o[layout.POINTCLOUD_XYZ].astype(np.float32)
         ep[keys.PCD_RGB] = o[layout.POINTCLOUD_RGB].astype(np.uint8)
         ep[keys.PCD_MASK] = o[layout.POINTCLOUD_MASK].astype(bool)
+    for cam in layout.CAMERAS:  # the task's opt-in camera images, in the reference recorder's layout
+        if layout.rgb_key(cam) in o:
+            ep[keys.rgb_image(cam)] = o[layout.rgb_key(cam)].astype(np.uint8)
     return ep
 
 
