@@ -305,3 +305,26 @@ def test_float64_and_extra_arm_columns_are_accepted(bundle, rng):
     o64["qpos/left_arm"] = np.concatenate([o64["qpos/left_arm"], [9.0, 9.0]])  # the reference reads [:6]
     o64["qpos/left_gripper"] = float(o["qpos/left_gripper"])
     np.testing.assert_array_equal(Policy(bundle).step(o64, key=key).normalized, ref)
+
+
+def test_a_spec_with_cameras_requires_and_checks_their_images(rng):
+    from brs_jax.observation import ObsSpec, validate_observation
+
+    spec = ObsSpec("pointcloud", max_points=256, cameras=("head",))
+    assert layout.rgb_key("head") in spec.required and spec.to_dict()["cameras"] == ["head"]
+    assert "cameras" not in ObsSpec("pointcloud").to_dict()  # the wire's spec without images is unchanged
+    o = raw_obs(rng)
+    with pytest.raises(ProtocolError, match="missing") as e:
+        validate_observation(o, spec)
+    assert e.value.field == "obs/rgb/head"
+    o["rgb/head"] = np.zeros((40, 64, 3), np.float32)
+    with pytest.raises(
+        ProtocolError, match=r"expected uint8 of shape \(H, W, 3\), got float32 \(40, 64, 3\)"
+    ):
+        validate_observation(o, spec)
+    o["rgb/head"] = np.zeros((40, 64, 3), np.uint8)
+    assert validate_observation(o, spec)["rgb/head"].shape == (40, 64, 3)
+    with pytest.raises(ProtocolError, match="unknown key"):
+        validate_observation(o, ObsSpec("pointcloud", max_points=256))
+    with pytest.raises(ValueError, match=r"ObsSpec\.cameras"):
+        ObsSpec("pointcloud", cameras=("tail",))
