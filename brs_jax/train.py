@@ -50,6 +50,7 @@ from brs_jax.checkpoint import (
 from brs_jax.data import DataError, TrainLoader
 from brs_jax.experiment import ExperimentConfig, TrainConfig, load_experiment
 from brs_jax.metrics import MetricsWriter, write_config
+from brs_jax.models.heads import policy_head
 from brs_jax.normalize import NormStats, NormStatsError
 
 DATA_AXIS = "data"
@@ -217,13 +218,16 @@ class Programs:
 
 
 def build_programs(cfg: ExperimentConfig, mesh: Mesh) -> Programs:
-    """WB-VIMA's init and train step for ``cfg``: ``diffusion.loss`` under the reference optimizer."""
+    """The init and train step of ``cfg.model``'s family (``models.heads.policy_head``: its init, loss and
+    weight-decay mask; WB-VIMA's are ``networks.init``, ``diffusion.loss``, ``networks.weight_decay_mask``)
+    under the reference optimizer."""
     tc = cfg.train
-    params_shape = jax.eval_shape(lambda k: networks.init(cfg.model, k), jax.random.key(0))
-    tx = make_optimizer(tc, networks.weight_decay_mask(params_shape))
+    head = policy_head(cfg.model)
+    params_shape = jax.eval_shape(lambda k: head.init(cfg.model, k), jax.random.key(0))
+    tx = make_optimizer(tc, head.weight_decay_mask(params_shape))
 
     def init_state(rng: jax.Array) -> TrainState:
-        params = networks.init(cfg.model, jax.random.fold_in(jax.random.wrap_key_data(rng), _INIT_STREAM))
+        params = head.init(cfg.model, jax.random.fold_in(jax.random.wrap_key_data(rng), _INIT_STREAM))
         return TrainState(
             step=jnp.zeros((), jnp.int32),
             params=params,
@@ -233,7 +237,7 @@ def build_programs(cfg: ExperimentConfig, mesh: Mesh) -> Programs:
         )
 
     def loss_fn(params: Any, batch: Any, key: jax.Array) -> tuple[jax.Array, Mapping[str, jax.Array]]:
-        return diffusion.loss(cfg.model, params, batch, key, train=True)
+        return head.loss(cfg.model, params, batch, key, train=True)
 
     step = make_train_step(
         loss_fn, tx, grad_clip=tc.grad_clip, ema_decay=tc.ema_decay if tc.ema else None, lr_fn=lr_schedule(tc)
@@ -403,6 +407,25 @@ class _Validator:
         self.loader.close()
 
 
+def _check_family(cfg: ExperimentConfig) -> None:
+    """What a model family other than WB-VIMA needs of the run: the cameras it reads in the batches, and no
+    validation or evaluation hooks yet (the sampled-action L1 and the policy bridge are WB-VIMA's)."""
+    family = policy_head(cfg.model).family
+    if family == "wbvima":
+        return
+    cameras = getattr(cfg.model, "cameras", ())
+    if tuple(cfg.data.cameras) != tuple(cameras):
+        raise config_lib.ConfigError(
+            f"data.cameras={cfg.data.cameras}: the {family} model reads the images of {cameras} "
+            f"(model.cameras); set data.cameras={list(cameras)}"
+        )
+    if cfg.train.val_every > 0 or (cfg.eval.every > 0 and cfg.eval.hooks):
+        raise config_lib.ConfigError(
+            f"model family {family!r}: validation and evaluation hooks run WB-VIMA models only so far; "
+            "set train.val_every=0 and eval.every=0"
+        )
+
+
 def train(
     cfg: ExperimentConfig,
     workdir: str | Path,
@@ -418,6 +441,7 @@ def train(
     another run. SIGINT/SIGTERM save a checkpoint and return with ``interrupted=True``.
     """
     tc = cfg.train
+    _check_family(cfg)
     workdir = Path(workdir).absolute()
     mesh = make_mesh(devices)
     if tc.batch_size % mesh.size:

@@ -103,8 +103,20 @@ def test_ray_cast_images_are_the_flat_renders_of_the_same_cameras(env_on, states
         assert np.mean(same) >= 0.95, (cam, np.mean(same))  # the rest: edge pixels, rasterised vs ray
 
 
+@pytest.fixture(scope="module")
+def collected(env_on, tmp_path_factory):
+    """A tiny collection with images: two expert episodes cut at 6 steps, and their rollouts."""
+    from brs_jax.sim import collect
+
+    ro, _ = collect.ExpertRunner.build(env_on).run(np.arange(2), max_steps=6)
+    episodes, attrs, _ = collect.select_episodes(ro, keep_failures=True)
+    path = tmp_path_factory.mktemp("images") / "images.h5"
+    collect.write_demos(env_on, path, episodes, attrs, 0.0)
+    return path, ro
+
+
 def test_a_tiny_collection_stores_the_images_and_the_loader_and_policy_preprocess_them_alike(
-    env_on, tmp_path
+    env_on, collected, tmp_path
 ):
     import h5py
 
@@ -112,12 +124,8 @@ def test_a_tiny_collection_stores_the_images_and_the_loader_and_policy_preproces
     from brs_jax.networks import ModelConfig
     from brs_jax.normalize import normalize_image
     from brs_jax.policy import PolicyCore
-    from brs_jax.sim import collect
 
-    ro, _ = collect.ExpertRunner.build(env_on).run(np.arange(2), max_steps=6)
-    episodes, attrs, _ = collect.select_episodes(ro, keep_failures=True)
-    path = tmp_path / "images.h5"
-    collect.write_demos(env_on, path, episodes, attrs, 0.0)
+    path, ro = collected
     with h5py.File(path, "r") as f:
         for b in range(2):
             for cam in layout.CAMERAS:
@@ -147,3 +155,39 @@ def test_a_tiny_collection_stores_the_images_and_the_loader_and_policy_preproces
                                                       [layout.image_key("head")][0]))  # fmt: skip
     levels = np.arange(256, dtype=np.uint8)
     np.testing.assert_array_equal(normalize_image(levels), np.asarray(jax.jit(normalize_image)(levels)))
+
+
+def test_rgb_dp_trains_on_the_tiny_collection_and_lowers_its_loss(collected, tmp_path):
+    """train.py runs RGB-DP through its policy head (models/heads.py): 30 steps on the 12 frames of two
+    episodes lower the loss of a fixed batch, noise and timesteps below the trainer's initial params' (by 11 %)."""
+    from brs_jax.data import DataConfig, TrainLoader
+    from brs_jax.experiment import ExperimentConfig, TrainConfig
+    from brs_jax.models import rgb_dp
+    from brs_jax.models.resnet import ResNetConfig
+    from brs_jax.train import build_programs, make_mesh, train
+
+    path, _ = collected
+    model = rgb_dp.RGBDPConfig(
+        cameras=("head",), image_size=(40, 64), resnet=ResNetConfig(widths=(16, 32), blocks=(1, 1), group_size=8,
+        out_dim=64), prop_hidden_dim=64, prop_out_dim=64, fusion_hidden_dims=(128,), cond_dim=64,
+        unet_down_dims=(32, 64), diffusion_step_embed_dim=32,
+    )  # fmt: skip
+    data = DataConfig(paths=(str(path),), cameras=("head",), num_points=512, val_fraction=0.0,
+                      cache_dir=str(tmp_path / "cache"), progress=False)  # fmt: skip
+    tc = TrainConfig(num_steps=30, batch_size=8, lr=1e-3, lr_min=1e-3, warmup_steps=1, cosine_steps=1000,
+                     log_every=10, val_every=0, checkpoint_every=30, async_checkpoint=False)  # fmt: skip
+    cfg = ExperimentConfig(model=model, data=data, train=tc)
+    with TrainLoader(data, batch_size=8) as loader:
+        batch = loader.batch(0)
+    k_eps, k_t = jax.random.split(jax.random.key(7))
+    eps = jax.random.normal(k_eps, (8, model.action_horizon, layout.ACTION_DIM))
+    t = jax.random.randint(k_t, (8,), 0, model.num_train_timesteps)
+    fixed_loss = jax.jit(lambda p: rgb_dp.loss_with_noise(model, p, batch, eps, t)[0])
+
+    result = train(cfg, tmp_path / "run")
+    assert result.step == 30
+    initial = build_programs(cfg, make_mesh()).init(jax.random.key_data(jax.random.key(tc.seed))).params
+    before, after = float(fixed_loss(initial)), float(fixed_loss(result.state.params))
+    assert after < 0.92 * before, (before, after)
+    with pytest.raises(config.ConfigError, match=r"data\.cameras=\(\): the rgb_dp model reads"):
+        train(dataclasses.replace(cfg, data=dataclasses.replace(data, cameras=())), tmp_path / "other")
