@@ -228,17 +228,20 @@ class ExpertController:
 
 # --- the vision check's views of the scene ---------------------------------------------------------------------
 def scene_keys(obs: Mapping[str, jax.Array]) -> tuple[str, ...]:
-    """The observation keys that carry the scene (point cloud or goal), as opposed to proprioception."""
+    """The observation keys that carry the scene (point cloud or goal, camera images), as opposed to
+    proprioception."""
     cloud = tuple(
         k for k in (layout.POINTCLOUD_XYZ, layout.POINTCLOUD_RGB, layout.POINTCLOUD_MASK) if k in obs
     )
-    return cloud + ((layout.GOAL,) if layout.GOAL in obs else ())
+    images = tuple(layout.rgb_key(c) for c in layout.CAMERAS if layout.rgb_key(c) in obs)
+    return cloud + ((layout.GOAL,) if layout.GOAL in obs else ()) + images
 
 
 def view_obs(obs: Mapping[str, jax.Array], view: jax.Array, key: jax.Array) -> dict[str, jax.Array]:
     """Batched raw observations (leading axis B) as the vision check shows them: ``view`` indexes
     :data:`VIEWS` (a traced int32). ``shuffled``: the scene keys of environment ``(i + k) mod B`` with one
-    random ``k`` in [1, B) from ``key``; ``zeroed``: no points (mask False, xyz and rgb 0) and a zero goal."""
+    random ``k`` in [1, B) from ``key``; ``zeroed``: no points (mask False, xyz and rgb 0), a zero goal and
+    black images."""
     obs = dict(obs)
     keys = scene_keys(obs)
     b = next(iter(obs.values())).shape[0]

@@ -260,6 +260,21 @@ def test_zeroed_view_is_all_padding_after_the_shared_preprocessing():
     )
 
 
+def test_camera_images_are_shuffled_with_the_cloud_and_zeroed_black():
+    obs = _cloud_obs(2) | {
+        layout.rgb_key("head"): jnp.asarray(
+            np.random.default_rng(1).integers(0, 256, (2, 4, 6, 3)), jnp.uint8
+        )
+    }
+    assert evaluate.scene_keys(obs)[-1] == layout.rgb_key("head")
+    shuffled = evaluate.view_obs(obs, jnp.int32(evaluate.VIEWS.index("shuffled")), jax.random.key(0))
+    for k in (layout.POINTCLOUD_XYZ, layout.rgb_key("head")):  # b = 2: the other environment's, together
+        np.testing.assert_array_equal(shuffled[k], obs[k][::-1])
+    zeroed = evaluate.view_obs(obs, jnp.int32(evaluate.VIEWS.index("zeroed")), jax.random.key(0))
+    np.testing.assert_array_equal(zeroed[layout.rgb_key("head")], 0)
+    np.testing.assert_array_equal(zeroed["qpos/torso"], obs["qpos/torso"])
+
+
 def test_vision_check_runs_in_the_same_program(evaluator, bundle, env, policy_runs):
     compiles = evaluator.compiles
     results = evaluate.evaluate(

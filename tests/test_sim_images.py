@@ -177,6 +177,9 @@ def test_rgb_dp_trains_on_the_tiny_collection_and_lowers_its_loss(collected, tmp
     tc = TrainConfig(num_steps=30, batch_size=8, lr=1e-3, lr_min=1e-3, warmup_steps=1, cosine_steps=1000,
                      log_every=10, val_every=0, checkpoint_every=30, async_checkpoint=False)  # fmt: skip
     cfg = ExperimentConfig(model=model, data=data, train=tc)
+    assert (
+        config.from_dict(ExperimentConfig, config.to_dict(cfg)) == cfg
+    )  # the stored config keeps its family
     with TrainLoader(data, batch_size=8) as loader:
         batch = loader.batch(0)
     k_eps, k_t = jax.random.split(jax.random.key(7))
