@@ -32,9 +32,11 @@ import jax.numpy as jnp
 
 from brs_jax import diffusion, layers, layout, networks
 from brs_jax.layers import Params
+from brs_jax.layout import image_key
 from brs_jax.models import resnet
-from brs_jax.models.resnet import ResNetConfig, image_key
+from brs_jax.models.resnet import ResNetConfig
 from brs_jax.networks import ModelConfig
+from brs_jax.normalize import normalize_image
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +123,7 @@ def _images(cfg: RGBDPConfig, obs: dict[str, Any], cam: str) -> jax.Array:
         raise KeyError(
             f"observation key {key!r} missing (RGBDPConfig.cameras={cfg.cameras}; got {sorted(obs)})"
         )
-    return resnet.to_unit_float(obs[key], key)
+    return normalize_image(obs[key], key)
 
 
 def encode(cfg: RGBDPConfig, params: Params, obs: dict[str, Any]) -> jax.Array:
