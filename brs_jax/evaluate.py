@@ -18,8 +18,9 @@ How the policy runs (the reference's synchronous loop, ``wbvima_spec.md`` e.4; :
 * every step's raw observation enters the T_o history (through ``PolicyCore``'s token cache; only the
   T_o − 1 steps before a re-plan are encoded, since older ones never reach the model);
 * at a re-plan step the policy samples a chunk of T_a actions from the newest T_o observations and the
-  loop executes its actions ``s, s + 1, …, T_a − 1`` (``s = action_execute_start_idx``), each for
-  ``action_repeat`` steps, then re-plans. Default ``s = 0``, ``action_repeat = 1``: all 8 actions at 10 Hz,
+  loop executes its actions ``s, s + 1, …, T_a − 1`` (``s = action_execute_start_idx``; only the first
+  ``execute_steps`` of them when that is set, to re-plan more often), each for ``action_repeat`` steps,
+  then re-plans. Default ``s = 0``, ``action_repeat = 1``: all 8 actions at 10 Hz,
   the reference's synchronous rollout (``R1SyncedRollout``) and the timing of the training data (action i of
   a chunk is the command for i steps after its observation). ``s = 1`` is the reference's asynchronous
   default, which skips the first action to hide inference latency; the simulator has none, so that mode
@@ -86,13 +87,15 @@ class ChunkSchedule:
     """When a chunked policy re-plans, observes and which chunk index it executes at step ``t`` (0-based
     within the episode). Works on Python ints and on traced jax integers alike.
 
-    ``period`` steps per chunk = (T_a − start_idx) · action_repeat.
+    ``period`` steps per chunk = k · action_repeat, with k = ``execute_steps`` chunk actions executed
+    (0: all of ``start_idx … T_a − 1``, k = T_a − start_idx).
     """
 
     action_horizon: int = layout.ACTION_HORIZON  # T_a
     obs_window: int = layout.OBS_WINDOW  # T_o
     start_idx: int = 0  # action_execute_start_idx
     action_repeat: int = 1  # 10 Hz steps each action is held
+    execute_steps: int = 0  # chunk actions executed before re-planning; 0 = all from start_idx on
 
     def __post_init__(self) -> None:
         if not 0 <= self.start_idx < self.action_horizon:
@@ -101,12 +104,17 @@ class ChunkSchedule:
             )
         if self.action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
+        if not 0 <= self.execute_steps <= self.action_horizon - self.start_idx:
+            raise ValueError(
+                f"execute_steps must be in [0, T_a − start_idx = {self.action_horizon - self.start_idx}] "
+                f"(0 = all), got {self.execute_steps}"
+            )
         if self.obs_window < 1:
             raise ValueError(f"obs_window must be >= 1, got {self.obs_window}")
 
     @property
     def period(self) -> int:
-        return (self.action_horizon - self.start_idx) * self.action_repeat
+        return (self.execute_steps or self.action_horizon - self.start_idx) * self.action_repeat
 
     def phase(self, t: Any) -> Any:
         return t % self.period
@@ -145,9 +153,13 @@ class PolicyController:
     schedule: ChunkSchedule
 
     @classmethod
-    def build(cls, core: PolicyCore, start_idx: int = 0, action_repeat: int = 1) -> PolicyController:
+    def build(
+        cls, core: PolicyCore, start_idx: int = 0, action_repeat: int = 1, execute_steps: int = 0
+    ) -> PolicyController:
         m = core.model
-        return cls(core, ChunkSchedule(m.action_horizon, m.obs_window, start_idx, action_repeat))
+        return cls(
+            core, ChunkSchedule(m.action_horizon, m.obs_window, start_idx, action_repeat, execute_steps)
+        )
 
     def init(self, params: Any, states: State, keys: jax.Array) -> tuple[Any, jax.Array]:
         b = keys.shape[0]
@@ -350,6 +362,7 @@ class Evaluator:
         baselines: Sequence[str] = (NOOP, EXPERT),
         start_idx: int = 0,
         action_repeat: int = 1,
+        execute_steps: int = 0,
         max_steps: int | None = None,
         compiler_options: Mapping[str, Any] | None = None,
     ) -> Evaluator:
@@ -362,7 +375,7 @@ class Evaluator:
                 env.norm_stats, f"the bundle's normalisation and the {env.name} environment's"
             )
             core = PolicyCore.from_bundle(bundle)
-            controllers[POLICY] = PolicyController.build(core, start_idx, action_repeat)
+            controllers[POLICY] = PolicyController.build(core, start_idx, action_repeat, execute_steps)
         for name in baselines:
             if name == NOOP:
                 controllers[NOOP] = NoopController(env.norm_stats)
@@ -626,6 +639,7 @@ def evaluate(
     controllers: Sequence[str] = CONTROLLERS,
     start_idx: int = 0,
     action_repeat: int = 1,
+    execute_steps: int = 0,
     max_steps: int | None = None,
     videos: int = 0,
     progress: bool = False,
@@ -648,6 +662,7 @@ def evaluate(
             baselines=[c for c in controllers if c != POLICY],
             start_idx=start_idx,
             action_repeat=action_repeat,
+            execute_steps=execute_steps,
             max_steps=max_steps,
         )
     if vision_check and POLICY not in controllers:
@@ -783,6 +798,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--action-repeat", type=int, default=1, help="10 Hz steps each chunk action is held (default 1)"
     )
     p.add_argument(
+        "--execute-steps",
+        type=int,
+        default=0,
+        help="chunk actions executed before each re-plan (default 0: all from the start index on)",
+    )
+    p.add_argument(
         "--max-steps", type=int, default=None, help="steps per episode (default: the task's horizon)"
     )
     p.add_argument(
@@ -817,7 +838,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         env = sim.make(args.task, config_lib.apply_overrides(sim.default_config(args.task), args.overrides))
         evaluator = Evaluator.for_bundle(
             env, bundle, args.batch, baselines=[c for c in controllers if c != POLICY],
-            start_idx=args.action_execute_start_idx, action_repeat=args.action_repeat, max_steps=args.max_steps,
+            start_idx=args.action_execute_start_idx, action_repeat=args.action_repeat,
+            execute_steps=args.execute_steps, max_steps=args.max_steps,
         )  # fmt: skip
         print(f"compiling the rollout program (batch {args.batch}) ...", file=sys.stderr)
         evaluator.compile(None if bundle is None else bundle.params)
@@ -830,7 +852,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     extra = {"execution": {"action_execute_start_idx": args.action_execute_start_idx,
-                           "action_repeat": args.action_repeat, "max_steps": evaluator.max_steps},
+                           "action_repeat": args.action_repeat, "execute_steps": args.execute_steps,
+                           "max_steps": evaluator.max_steps},
              "bundle": args.bundle}  # fmt: skip
     reports = write_outputs(env, results, args.out, extra=extra, title=f"{args.task}, seeds {args.seed}+")
     print(eval_stats.format_table(reports))

@@ -222,6 +222,27 @@ def test_cache_is_built_once_and_rebuilt_when_a_file_changes(tmp_path):
     assert len(data_files) == 2 and not [f for f in os.listdir(tmp_path / "c") if f.endswith(".tmp")]
 
 
+def test_a_failed_cache_build_leaves_nothing_behind(tmp_path):
+    """A bad frame found half-way through the build: a DataError naming the step, and no cache files, final
+    or temporary, in the cache directory (each file is written atomically and the completing metadata last)."""
+    import h5py
+
+    path = tmp_path / "d.hdf5"
+    synthetic.write_synthetic_training_file(path, seed=2, num_demos=2, num_points=(3, 6))
+    with h5py.File(path, "a") as f:
+        demo = f[sorted(f)[-1]]  # the last episode: the build fails after writing the first one's frames
+        xyz, mask = demo[keys.PCD_XYZ], demo[keys.PCD_MASK][()]
+        t, i = np.argwhere(mask)[-1]
+        row = xyz[t]
+        row[i] = np.nan
+        xyz[t] = row
+    cfg = DataConfig(paths=(str(path),), task=synthetic.SYNTHETIC_TASK, num_points=6, cache_dir=str(tmp_path / "c"),
+                     val_fraction=0.0, progress=False)  # fmt: skip
+    with pytest.raises(DataError, match=rf"NaN/inf in real points at step {t}"):
+        TrainLoader(cfg, 4)
+    assert os.listdir(tmp_path / "c") == []
+
+
 def test_goal_task_without_point_clouds(tmp_path):
     path = tmp_path / "wipe.hdf5"
     synthetic.write_synthetic_training_file(path, seed=4, num_demos=3, goal_dim=3, pointcloud=False)

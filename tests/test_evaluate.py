@@ -145,6 +145,15 @@ def test_chunk_schedule_by_hand():
     assert [t for t in range(20) if evaluate.ChunkSchedule(8, 3, 0, 1).observes(t)] == [6, 7, 14, 15]
     with pytest.raises(ValueError, match="action_execute_start_idx"):
         evaluate.ChunkSchedule(8, 2, 8, 1)
+    # execute_steps: only the first k actions of each chunk, then re-plan (k = 4: twice as often).
+    half = evaluate.ChunkSchedule(8, 2, 0, 1, execute_steps=4)
+    assert index(half, 10) == [0, 1, 2, 3, 0, 1, 2, 3, 0, 1]
+    assert [t for t in range(12) if half.replans(t)] == [0, 4, 8]
+    assert [t for t in range(12) if half.observes(t)] == [3, 7, 11]
+    assert index(evaluate.ChunkSchedule(8, 2, 1, 2, execute_steps=3), 8) == [1, 1, 2, 2, 3, 3, 1, 1]
+    assert evaluate.ChunkSchedule(8, 2, 1, 1, execute_steps=7).period == sch(1, 1).period == 7
+    with pytest.raises(ValueError, match="execute_steps"):
+        evaluate.ChunkSchedule(8, 2, 1, 1, execute_steps=8)
 
 
 @pytest.mark.parametrize(("start", "repeat"), PROBES)

@@ -27,7 +27,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from brs_jax.atomic import temp_path_beside
+from brs_jax.atomic import atomic_open, atomic_path
 from brs_jax.data import keys
 from brs_jax.data.h5io import DataError, EpisodeRef, open_group
 
@@ -69,12 +69,6 @@ def _fingerprint(
     }
     key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:20]
     return key, payload
-
-
-def _commit(tmp: str, final: str) -> None:
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
 
 
 def _try_open(base: str, payload: dict) -> PointCloudCache | None:
@@ -128,8 +122,8 @@ def open_or_build(
 
     counts = _frame_counts(refs)
     width = max(int(num_points), int(counts.max(initial=0)))
-    tmp_counts, tmp_data = temp_path_beside(base + "-counts.npy"), temp_path_beside(base + ".npy")
-    try:
+    # The counts, then the clouds, then the metadata that says the cache is complete: each atomically.
+    with atomic_path(base + ".npy") as tmp_data:
         data = np.lib.format.open_memmap(
             tmp_data, mode="w+", dtype=np.float16, shape=(2, len(counts), width, 3)
         )
@@ -158,18 +152,10 @@ def open_or_build(
         bar.close()
         data.flush()
         del data
-        with open(tmp_counts, "wb") as fh:  # a file object: np.save would append ".npy" to a name
-            np.save(fh, counts)
-        _commit(tmp_counts, base + "-counts.npy")
-        _commit(tmp_data, base + ".npy")
-        tmp_meta = temp_path_beside(base + ".json")
-        with open(tmp_meta, "w") as fh:
-            json.dump({"payload": payload, "width": width}, fh)
-        _commit(tmp_meta, base + ".json")
-    finally:
-        for t in (tmp_counts, tmp_data):
-            if os.path.exists(t):
-                os.unlink(t)
+        with atomic_path(base + "-counts.npy") as tmp_counts, open(tmp_counts, "wb") as fh:
+            np.save(fh, counts)  # a file object: np.save would append ".npy" to a name
+    with atomic_open(base + ".json") as fh:
+        json.dump({"payload": payload, "width": width}, fh)
     opened = _try_open(base, payload)
     if opened is None:
         raise DataError(f"{base}: the point-cloud cache just written cannot be opened again")
