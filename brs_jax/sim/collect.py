@@ -73,24 +73,34 @@ def _link_poses(env: R1Env, site_xpos: np.ndarray, site_xmat: np.ndarray) -> dic
 @dataclasses.dataclass(frozen=True)
 class ExpertRunner:
     """The jitted pieces of a batched expert rollout, built once and shared (tests, collection, videos):
-    ``reset(keys)``, ``init(states)``, ``act(states, expert_states, keys)``, ``step(states, actions)``."""
+    ``reset(keys)``, ``init(states)``, ``act(states, expert_states, keys)``, ``step(states, actions)`` and
+    ``label(states, actions)``, the robot command an action becomes in a state (what ``step`` applies)."""
 
     env: R1Env
     reset: Callable
     init: Callable
     act: Callable
     step: Callable
+    label: Callable
 
     @classmethod
     def build(cls, env: R1Env) -> ExpertRunner:
         benv = mjx_env.VmapWrapper(env)
         expert = registry.make_expert(env)
+
+        def label(state: State, action: jax.Array) -> controllers.Command:
+            command = controllers.command_from_action(
+                action, env.norm_stats, env.task_spec.gripper_close_stroke
+            )
+            return env.restrict_command(state, command)
+
         return cls(
             env,
             jax.jit(benv.reset),
             jax.jit(jax.vmap(expert.init)),
             jax.jit(jax.vmap(expert.act)),
             jax.jit(benv.step),
+            jax.jit(jax.vmap(label)),
         )
 
     def run(
@@ -99,26 +109,46 @@ class ExpertRunner:
         max_steps: int | None = None,
         on_step: Callable[[int], None] | None = None,
         keep_states: bool = False,
+        action_noise: float = 0.0,
     ) -> tuple[Rollouts, list[State]]:
         """Expert episodes from ``seeds`` (one environment each), until all are done or ``max_steps``.
-        With ``keep_states`` also returns the host copy of every state (for videos)."""
+        With ``keep_states`` also returns the host copy of every state (for videos).
+
+        ``action_noise`` σ > 0 collects recovery data (DART, Laskey et al. 2017): the robot executes the
+        expert's normalised action plus N(0, σ²) on every dimension but the grippers (clipped to [-1, 1]),
+        while the recorded command is the expert's own, clean one; the expert sees where the noise took the
+        robot and corrects from there."""
+        if action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {action_noise}")
         env = self.env
         max_steps = max_steps or env.episode_steps
         keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
         states = self.reset(keys)
         expert_states = self.init(states)
         key = jax.random.key(int(seeds[0]) ^ 0x5EED)
+        noise_key = jax.random.key(int(seeds[0]) ^ 0xDA27)
+        noisy = np.ones(layout.ACTION_DIM, np.float32)
+        for part in ("left_gripper", "right_gripper"):
+            noisy[layout.ACTION_SLICES[part]] = 0.0
         recs, kept = [], []
         done = np.zeros(len(seeds), bool)
         for i in range(max_steps):
             action, expert_states = self.act(
                 states, expert_states, jax.random.split(jax.random.fold_in(key, i), len(seeds))
             )
-            nxt = self.step(states, action)
+            if action_noise > 0:
+                eps = jax.random.normal(jax.random.fold_in(noise_key, i), action.shape) * (
+                    action_noise * noisy
+                )
+                nxt = self.step(states, jnp.clip(action + eps, -1.0, 1.0))
+                command = self.label(states, action)
+            else:
+                nxt = self.step(states, action)
+                command = nxt.info["command"]
             data = states.data
             host = jax.device_get({
                 "obs": states.obs, "site": (data.site_xpos, data.site_xmat), "qvel": data.qvel,
-                "nxt": (nxt.info["command"], nxt.done, nxt.metrics),
+                "nxt": (command, nxt.done, nxt.metrics),
             })  # fmt: skip
             command, step_done, metrics = host["nxt"]
             recs.append({
@@ -228,8 +258,10 @@ def write_demos(
     episodes: Sequence[dict[str, np.ndarray]],
     demo_attrs: Sequence[dict[str, Any]],
     success_rate: float,
+    action_noise: float = 0.0,
 ) -> None:
-    """A BRS training file with the task's ``TaskSpec`` (``brs_jax_task_spec``) and the sim config."""
+    """A BRS training file with the task's ``TaskSpec`` (``brs_jax_task_spec``), the sim config and the
+    collection's action noise (``brs_jax_action_noise``, 0 = the expert's own actions executed)."""
     from brs_jax.data import keys, task_spec_to_json, write_training_file
 
     file_attrs = {
@@ -237,6 +269,7 @@ def write_demos(
         "brs_jax_sim_task": env.name,
         "brs_jax_sim_config": config.to_json(env.config),
         "brs_jax_sim_success_rate": float(success_rate),
+        "brs_jax_action_noise": float(action_noise),
     }
     write_training_file(path, list(episodes), file_attrs=file_attrs, demo_attrs=list(demo_attrs))
 
@@ -252,8 +285,10 @@ def collect(
     max_attempts: int | None = None,
     progress: bool = True,
     runner: ExpertRunner | None = None,
+    action_noise: float = 0.0,
 ) -> CollectResult:
-    """Run the expert until ``num_episodes`` episodes are kept, then write them to ``out`` (atomic)."""
+    """Run the expert until ``num_episodes`` episodes are kept, then write them to ``out`` (atomic);
+    ``action_noise`` > 0 executes noisy actions and records the expert's (:meth:`ExpertRunner.run`)."""
     if num_episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {num_episodes}")
     runner = runner or ExpertRunner.build(env)
@@ -267,7 +302,7 @@ def collect(
     while len(kept) < num_episodes and attempted < max_attempts:
         seeds = np.arange(next_seed, next_seed + batch_size)
         next_seed += batch_size
-        ro, _ = runner.run(seeds, on_step=bar.add_steps)
+        ro, _ = runner.run(seeds, on_step=bar.add_steps, action_noise=action_noise)
         episodes, attrs, ok = select_episodes(ro, keep_failures, num_episodes - len(kept))
         kept += episodes
         demo_attrs += attrs
@@ -280,7 +315,7 @@ def collect(
             f"{env.name}: only {len(kept)} of {num_episodes} episodes succeeded in {attempted} attempts "
             f"(success rate {successes / max(attempted, 1):.0%}); pass --keep-failures to keep failed ones"
         )
-    write_demos(env, out, kept, demo_attrs, successes / max(attempted, 1))
+    write_demos(env, out, kept, demo_attrs, successes / max(attempted, 1), action_noise)
     steps = sum(len(next(iter(ep.values()))) for ep in kept)
     return CollectResult(os.fspath(out), len(kept), attempted, successes, steps, time.perf_counter() - t0)
 
@@ -353,6 +388,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--max-attempts", type=int, default=None, help="give up after this many episodes (default 2N+B)"
     )
+    p.add_argument(
+        "--action-noise", type=float, default=0.0,
+        help="recovery data: execute the expert's normalised action + N(0, sigma^2) (grippers excepted) and "
+        "record the expert's clean action (DART); default 0",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "overrides", nargs="*", metavar="path=value",
@@ -372,6 +412,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res = collect(
         env, args.episodes, args.out, batch_size=args.batch_size, seed=args.seed,
         keep_failures=args.keep_failures, max_attempts=args.max_attempts, progress=not args.no_progress,
+        action_noise=args.action_noise,
     )  # fmt: skip
     print(
         f"wrote {res.path}: {res.episodes} episodes, {res.steps} steps; expert success {res.successes}/"
