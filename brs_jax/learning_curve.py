@@ -81,6 +81,13 @@ def learning_curve(
         for s, r in done.get("success", {}).items()
         if r.get("episodes") == episodes and r.get("first_seed") == seed
     }
+    val = validation_curve(workdir)  # the run's metrics.csv: read once, it does not change here
+
+    def save() -> dict[str, Any]:
+        result = {"success": dict(sorted(runs.items(), key=lambda kv: int(kv[0]))), "val": val}
+        write_text_atomic(curve_path, json.dumps(result, indent=1))
+        return result
+
     for step in steps:
         if str(step) in runs:
             continue
@@ -94,17 +101,12 @@ def learning_curve(
         rep = evaluator.run(evaluate.POLICY, bundle.params, episodes, seed, progress=progress).summary()
         # Through JSON, so a fresh report equals the one a rerun reads back (tuples become lists).
         runs[str(step)] = json.loads(json.dumps(rep | {"first_seed": seed, "ema": bundle.meta["ema"]}))
-        result = {"success": runs, "val": validation_curve(workdir)}
-        write_text_atomic(curve_path, json.dumps(result, indent=1))
+        save()
         print(
             f"step {step}: {rep['entire_task_success']:.1%} entire-task success over {episodes} episodes",
             flush=True,
         )
-    result = {
-        "success": dict(sorted(runs.items(), key=lambda kv: int(kv[0]))),
-        "val": validation_curve(workdir),
-    }
-    write_text_atomic(curve_path, json.dumps(result, indent=1))
+    result = save()
     plot_curve(
         result, out / "curve.png", title=f"{workdir.name}: {episodes} held-out episodes per checkpoint"
     )
