@@ -74,7 +74,8 @@ def _link_poses(env: R1Env, site_xpos: np.ndarray, site_xmat: np.ndarray) -> dic
 class ExpertRunner:
     """The jitted pieces of a batched expert rollout, built once and shared (tests, collection, videos):
     ``reset(keys)``, ``init(states)``, ``act(states, expert_states, keys)``, ``step(states, actions)`` and
-    ``label(states, actions)``, the robot command an action becomes in a state (what ``step`` applies)."""
+    ``label(states, actions)``, the robot command an action becomes in a state (``R1Env.command``, what
+    ``step`` applies)."""
 
     env: R1Env
     reset: Callable
@@ -88,19 +89,13 @@ class ExpertRunner:
         benv = mjx_env.VmapWrapper(env)
         expert = registry.make_expert(env)
 
-        def label(state: State, action: jax.Array) -> controllers.Command:
-            command = controllers.command_from_action(
-                action, env.norm_stats, env.task_spec.gripper_close_stroke
-            )
-            return env.restrict_command(state, command)
-
         return cls(
             env,
             jax.jit(benv.reset),
             jax.jit(jax.vmap(expert.init)),
             jax.jit(jax.vmap(expert.act)),
             jax.jit(benv.step),
-            jax.jit(jax.vmap(label)),
+            jax.jit(jax.vmap(env.command)),
         )
 
     def run(

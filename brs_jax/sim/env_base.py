@@ -206,14 +206,19 @@ class R1Env(MjxEnv):
         obs = self._observe(data, task, k_obs)
         return State(data, obs, zeros, jnp.zeros((), bool), metrics, info)
 
+    def command(self, state: State, action: jax.Array) -> controllers.Command:
+        """The robot command the normalised 21-d ``action`` becomes in ``state``: what :meth:`step` applies
+        (and what a recorder of expert data labels a step with)."""
+        command = controllers.command_from_action(
+            jnp.asarray(action, jnp.float32), self.norm_stats, self.task_spec.gripper_close_stroke
+        )
+        return self.restrict_command(state, command)
+
     def step(self, state: State, action: jax.Array) -> State:
         """One 10 Hz policy step with the normalised 21-d ``action`` (grippers > 0 = close)."""
         info = state.info
         rng, k_obs = jax.random.split(info["rng"])
-        command = controllers.command_from_action(
-            jnp.asarray(action, jnp.float32), self.norm_stats, self.task_spec.gripper_close_stroke
-        )
-        command = self.restrict_command(state, command)
+        command = self.command(state, action)
         data, task = self._task_pre_physics(state, state.data, command)
         m = self.episode_model(task)
         data, cs = self._physics(m, data, info["controller"], command)
