@@ -88,7 +88,15 @@ def test_sampler_is_the_shared_ddim_sampler(params, batch):
     assert float(jnp.max(jnp.abs(a))) <= 1.0  # DDIM's clipped x̂0
     np.testing.assert_array_equal(rgb_dp_sample(CFG, params, obs, jax.random.key(3)), a)
     assert not np.allclose(rgb_dp_sample(CFG, params, obs, jax.random.key(4)), a)
-    assert set(diffusion.sampler_constants(CFG.diffusion, params).films) == {"flat"}  # one flat UNet head
+    constants = diffusion.sampler_constants(CFG.diffusion, params)
+    assert set(constants.films) == {"flat"}  # one flat UNet head
+    # Constants prepared once per checkpoint sample the same chunk as computing them inside the sampler.
+    cond = rgb_dp.encode(CFG, params, obs)
+    x = jax.random.normal(jax.random.key(3), a.shape, jnp.float32)
+    inside = diffusion.denoise(CFG.diffusion, params, cond, {"flat": x})
+    np.testing.assert_allclose(
+        diffusion.denoise(CFG.diffusion, params, cond, {"flat": x}, constants), inside, atol=1e-6
+    )
 
 
 def test_init_and_loss_are_deterministic(params, batch):

@@ -104,6 +104,11 @@ def test_token_cache_path_equals_full_window(model):
     assert tokens.shape == (2, CFG.obs_window, CFG.tokens_per_step, CFG.embed_dim)
     np.testing.assert_allclose(tokens, networks.tokenize(CFG, params, obs), atol=1e-6)
     np.testing.assert_allclose(fx.sample_from_tokens(CFG, params, tokens, key), full, rtol=0, atol=CHAIN_TOL)
+    # Constants prepared once per checkpoint (what PolicyCore.prepare passes) sample the same chunk.
+    constants = diffusion.sampler_constants(CFG, params)
+    np.testing.assert_allclose(
+        fx.sample_from_tokens(CFG, params, tokens, key, constants), full, rtol=0, atol=CHAIN_TOL
+    )
     every = fx.sample_all_steps(CFG, params, obs, key)
     assert every.shape == (2, CFG.obs_window, CFG.action_horizon, 21)
     np.testing.assert_allclose(every[:, -1], full, rtol=0, atol=CHAIN_TOL)
