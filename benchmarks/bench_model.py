@@ -40,7 +40,7 @@ from brs_jax.checkpoint import Bundle
 from brs_jax.compile_cache import enable_compilation_cache
 from brs_jax.normalize import NormStats
 from brs_jax.observation import PHYSICAL_RANGES, validate_observation
-from brs_jax.policy import Engine, PolicyState, batch_observations, cloud_bucket
+from brs_jax.policy import Engine, batch_observations, cloud_bucket
 
 
 def log(msg: str) -> None:
@@ -106,7 +106,7 @@ def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict
     t = time.perf_counter()
     first = engine.run("observe", [frame0], engine.fresh_states(1), next(keys), m)
     log(f"engine compiled in {time.perf_counter() - t:.1f} s")
-    history = (first.tokens, first.count)
+    history = first.state  # the PolicyState (tokens, count) after the first read
 
     def server_step() -> None:
         engine.run("infer", [frame1], history, next(keys), m)
@@ -116,7 +116,7 @@ def bench_inference(cfg: networks.ModelConfig, raw_params: dict, n: int) -> dict
     raw = batch_observations([frame1], engine.spec.modality, m, 1)
     norm_keys = next(keys)
     normalized = jax.block_until_ready(jax.jit(engine.core.normalize)(raw, norm_keys))
-    state = PolicyState(*history)
+    state = history
     unprepared = jax.jit(engine.core.act_normalized)
 
     def unprepared_step() -> None:

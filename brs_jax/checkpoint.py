@@ -14,8 +14,15 @@ Saves are asynchronous and atomic (orbax writes a temporary directory and rename
 last ``keep`` steps and the ``keep_best`` steps with the lowest validation L1 survive.
 
 An inference **bundle** is a separate orbax directory with only what a policy needs: params (EMA params when
-trained with EMA), the ``ModelConfig``, the ``NormStats`` and a format version. The server and the evaluator
+trained with EMA), the model config, the ``NormStats`` and a format version. The server and the evaluator
 load it through :func:`load_bundle` and never see optimizer state.
+
+Model families: the config's type is the family (``models.heads``: ``ModelConfig`` = WB-VIMA and its
+variants, ``RGBDPConfig``, ``ACTConfig``). A bundle names it in ``meta.family`` and is restored into that
+config type; a bundle without the field (every bundle written before the image baselines) is WB-VIMA. A
+training checkpoint stores the experiment config as plain JSON without a family, so :func:`export_bundle`
+restores its model section as the one family whose fields it has (WB-VIMA first: old runs stay WB-VIMA) —
+the rule ``ExperimentConfig``'s own ``model`` union follows.
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from brs_jax import config as config_lib
-from brs_jax.networks import ModelConfig
+from brs_jax.models import heads
 from brs_jax.normalize import NormStats
 
 ITEM_PARAMS = "params"
@@ -46,6 +53,7 @@ BEST_METRIC = "val/l1"  # lower is better, as the reference's ModelCheckpoint on
 
 BUNDLE_FORMAT = "brs_jax.Bundle"
 BUNDLE_VERSION = 1
+DEFAULT_FAMILY = "wbvima"  # the family of a bundle whose meta names none (written before families existed)
 
 
 class CheckpointError(RuntimeError):
@@ -218,14 +226,21 @@ class CheckpointStore:
 class Bundle:
     """Everything a policy needs and nothing a trainer needs.
 
-    ``params`` are jax arrays on this process's first device after :func:`load_bundle`; ``meta`` is free-form
-    JSON provenance (step, whether the params are EMA, the full experiment config, ...).
+    ``params`` are jax arrays on this process's first device after :func:`load_bundle`; ``model_config`` is
+    any family's config (:data:`brs_jax.models.heads.PolicyConfig`); ``meta`` is free-form JSON provenance
+    (step, whether the params are EMA, the full experiment config, ...) plus ``format``, ``version`` and
+    ``family`` once saved.
     """
 
     params: Any
-    model_config: ModelConfig
+    model_config: heads.PolicyConfig
     norm_stats: NormStats
     meta: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def family(self) -> str:
+        """The model family (``heads.policy_head(model_config).family``)."""
+        return heads.policy_head(self.model_config).family
 
 
 def _bundle_checkpointer() -> ocp.Checkpointer:
@@ -237,7 +252,7 @@ def save_bundle(path: str | Path, bundle: Bundle, *, overwrite: bool = False) ->
     path = Path(path).absolute()
     if path.exists() and not overwrite:
         raise CheckpointError(f"{path} already exists; choose another path or pass overwrite=True (--force)")
-    meta = dict(bundle.meta) | {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION}
+    meta = dict(bundle.meta) | {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "family": bundle.family}
     params = jax.device_get(bundle.params)  # host numpy: the bundle does not remember the trainer's mesh
     _bundle_checkpointer().save(
         path,
@@ -277,14 +292,32 @@ def load_bundle(path: str | Path) -> Bundle:
             f"{path}: bundle version {meta.get('version')!r} is not supported by this brs_jax "
             f"(expected {BUNDLE_VERSION}); re-export it from the training workdir"
         )
+    family = meta.get("family", DEFAULT_FAMILY)
     try:
-        model_config = config_lib.from_dict(ModelConfig, r["model_config"], "model_config")
+        cls = heads.config_class(family)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: meta.family: {e} (a newer brs_jax wrote this bundle?)") from e
+    try:
+        model_config = config_lib.from_dict(cls, r["model_config"], "model_config")
     except config_lib.ConfigError as e:
-        raise CheckpointError(f"{path}: {e}") from e
+        raise CheckpointError(f"{path}: {e} (meta.family is {family!r}: a {cls.__name__})") from e
     norm_stats = NormStats.from_dict(r["norm_stats"], where=f"{path}/norm_stats")
     host = ckptr.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore()))["params"]
     params = jax.device_put(host, jax.local_devices()[0])
     return Bundle(params=params, model_config=model_config, norm_stats=norm_stats, meta=meta)
+
+
+def model_config_from_dict(d: Mapping[str, Any], where: str = "model") -> heads.PolicyConfig:
+    """A model config stored as JSON without its family: the first family (``heads.HEADS`` order, WB-VIMA
+    first) whose config takes exactly these fields. Raises :class:`CheckpointError` with each family's
+    objection when none does."""
+    errors = []
+    for cls in heads.HEADS:
+        try:
+            return config_lib.from_dict(cls, d, where)
+        except (config_lib.ConfigError, TypeError, ValueError) as e:  # unknown fields, or a failed check
+            errors.append(f"{cls.__name__}: {e}")
+    raise CheckpointError(f"{where} is the config of no model family: " + "; ".join(errors))
 
 
 def export_bundle(
@@ -313,7 +346,9 @@ def export_bundle(
                 "export with --no-ema"
             )
         experiment = store.read_json(step, ITEM_CONFIG)
-        model_config = config_lib.from_dict(ModelConfig, experiment["model"], "model")
+        model_config = model_config_from_dict(
+            experiment["model"], f"{store.directory / str(step)}/{ITEM_CONFIG}: model"
+        )
         norm_stats = NormStats.from_dict(
             store.read_json(step, ITEM_NORM_STATS), where=f"step {step} norm_stats"
         )

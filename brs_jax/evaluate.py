@@ -43,10 +43,25 @@ side).
 The **vision check** (``--vision-check``, :data:`VIEWS`) runs the same policy on the same episodes twice more,
 with what it sees of the scene altered at every step before it reaches the policy (the simulator and the
 baselines are untouched): ``shuffled`` gives each environment the point cloud (or goal, for a state-based
-model) of another environment of the batch — a random non-zero cyclic shift of the batch, drawn anew each
-step, so no environment ever sees its own — and ``zeroed`` removes every point (mask all False: after the
-shared preprocessing the cloud is all padding, zeros; a goal becomes zeros). A policy that uses what it sees
-loses its success under both; one that succeeds anyway acts from proprioception alone.
+model) and the camera images of another environment of the batch — a random non-zero cyclic shift of the
+batch, drawn anew each step, so no environment ever sees its own — and ``zeroed`` removes every point (mask
+all False: after the shared preprocessing the cloud is all padding, zeros; a goal becomes zeros) and makes
+every image black. A policy that uses what it sees loses its success under both; one that succeeds anyway
+acts from proprioception alone. For the image models (RGB-DP, ACT) the images are what they see, so the
+check is theirs as it is WB-VIMA's: shuffled images come from another episode, zeroed ones are black (the
+cloud, which they do not read, is altered too and changes nothing for them).
+
+**Any model family** runs in the same loop (``policy.PolicyCore.from_bundle`` gives the core of the bundle's
+family, one compile per evaluator): WB-VIMA, RGB-DP and ACT, whose chunk of ``chunk_size`` actions is
+executed to its end as ACT does without temporal aggregation; ``--temporal-ensemble`` (ACT's
+``--temporal_agg``) makes each chunk one ensembled action, so the policy acts at every step. An image model
+needs the environment to render its cameras at its ``image_size``: the command line adds the bundle's
+cameras to the task's ``pointcloud.rgb_cameras`` itself (images cost no extra rays and leave the cloud
+bit-identical, so nothing else of the episode changes; :func:`with_bundle_cameras`), while
+:meth:`Evaluator.for_bundle` of an environment a caller built checks it (:func:`check_env_observation`) and
+names the override to pass, rather than rebuilding that environment behind the caller's back. The image size
+is the camera's ray grid (``pointcloud.head_rays`` / ``wrist_rays``): that one must be set to the model's by
+the user, since it also changes the point cloud.
 """
 
 from __future__ import annotations
@@ -68,7 +83,7 @@ from brs_jax import eval_stats, layout, mjx_env, sim
 from brs_jax.checkpoint import Bundle, load_bundle
 from brs_jax.mjx_env import State
 from brs_jax.normalize import NormStats
-from brs_jax.policy import PolicyCore
+from brs_jax.policy import Core, PolicyCore
 from brs_jax.sim.env_base import SAFETY_METRICS, R1Env
 
 POLICY, NOOP, EXPERT = "policy", "noop", "expert"
@@ -147,19 +162,20 @@ class Controller(Protocol):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PolicyController:
-    """A WB-VIMA policy (``PolicyCore``) executing action chunks on a :class:`ChunkSchedule`."""
+    """A policy core of any family (``policy.PolicyCore.from_bundle``) executing its action chunks on a
+    :class:`ChunkSchedule`."""
 
-    core: PolicyCore
+    core: Core
     schedule: ChunkSchedule
 
     @classmethod
     def build(
-        cls, core: PolicyCore, start_idx: int = 0, action_repeat: int = 1, execute_steps: int = 0
+        cls, core: Core, start_idx: int = 0, action_repeat: int = 1, execute_steps: int = 0
     ) -> PolicyController:
-        m = core.model
-        return cls(
-            core, ChunkSchedule(m.action_horizon, m.obs_window, start_idx, action_repeat, execute_steps)
+        schedule = ChunkSchedule(
+            core.action_horizon, core.obs_window, start_idx, action_repeat, execute_steps
         )
+        return cls(core, schedule)
 
     def init(self, params: Any, states: State, keys: jax.Array) -> tuple[Any, jax.Array]:
         b = keys.shape[0]
@@ -187,6 +203,55 @@ class PolicyController:
         ps, chunk = jax.lax.switch(branch, (replan, observe, keep), ps, chunk)
         action = jax.lax.dynamic_index_in_dim(chunk, sch.index(t), axis=1, keepdims=False)
         return action, (ps, chunk)
+
+
+RAY_GRID_FIELDS = {"head": "head_rays", "left_wrist": "wrist_rays", "right_wrist": "wrist_rays"}
+
+
+def with_bundle_cameras(task_config: Any, bundle: Bundle | None) -> Any:
+    """``task_config`` with the bundle model's cameras (``model_config.cameras``, none for WB-VIMA) added to
+    its ``pointcloud.rgb_cameras``; unchanged when they are there already or the task has no camera sensor
+    (then :func:`check_env_observation` says so)."""
+    cams = tuple(getattr(bundle.model_config, "cameras", ())) if bundle is not None else ()
+    sensor = getattr(task_config, "pointcloud", None)
+    if not cams or sensor is None or set(cams) <= set(sensor.rgb_cameras):
+        return task_config
+    rgb = tuple(c for c in layout.CAMERAS if c in sensor.rgb_cameras or c in cams)
+    return dataclasses.replace(task_config, pointcloud=dataclasses.replace(sensor, rgb_cameras=rgb))
+
+
+def check_env_observation(env: R1Env, core: Core) -> None:
+    """Raise a ``ValueError`` naming the task override to pass unless ``env``'s observation holds every key
+    the policy reads (``core.obs_spec().required``) and each camera image has the model's size."""
+    spec = core.obs_spec()
+    obs = jax.eval_shape(env.reset, jax.random.key(0)).obs  # shapes only: nothing runs
+    rendered = tuple(c for c in layout.CAMERAS if layout.rgb_key(c) in obs)
+    for key in spec.required:
+        if key in obs:
+            continue
+        camera = key.removeprefix("rgb/")
+        if camera in layout.CAMERAS:
+            wanted = tuple(c for c in layout.CAMERAS if c in rendered or c in spec.cameras)
+            raise ValueError(
+                f"the bundle's {core.family} model reads the {camera!r} camera's images ({key}); the "
+                f"{env.name} task config renders {list(rendered) or 'none'}: pass the task override "
+                f"pointcloud.rgb_cameras='{wanted}' (python -m brs_jax.evaluate adds it itself)"
+            )
+        raise ValueError(
+            f"the bundle's {core.family} model reads {key!r}, which the {env.name} environment does not "
+            f"observe (it has {sorted(obs)}); evaluate it on a task that provides it"
+        )
+    for camera in spec.cameras:
+        key = layout.rgb_key(camera)
+        got = tuple(obs[key].shape[:2])
+        if spec.image_size is not None and got != tuple(spec.image_size):
+            h, w = spec.image_size
+            raise ValueError(
+                f"the {env.name} environment's {key} images are {got} (H, W), the bundle's {core.family} "
+                f"model reads {tuple(spec.image_size)}: pass the task override "
+                f"pointcloud.{RAY_GRID_FIELDS[camera]}='({w}, {h})' (the camera's ray grid, width × height; "
+                "it also sets that camera's share of the point cloud)"
+            )
 
 
 def noop_action(norm_stats: NormStats, obs: Mapping[str, jax.Array]) -> jax.Array:
@@ -365,16 +430,19 @@ class Evaluator:
         execute_steps: int = 0,
         max_steps: int | None = None,
         compiler_options: Mapping[str, Any] | None = None,
+        temporal_ensemble: bool = False,
     ) -> Evaluator:
-        """The policy of ``bundle`` (if any) plus the named baselines, after checking that the bundle
-        normalises as the environment does."""
+        """The policy of ``bundle`` (if any, any model family) plus the named baselines, after checking that
+        the bundle normalises as the environment does and that the environment observes what the model
+        reads (:func:`check_env_observation`). ``temporal_ensemble``: ACT's, see the module docstring."""
         env = getattr(env, "unwrapped", env)
         controllers: dict[str, Controller] = {}
         if bundle is not None:
             bundle.norm_stats.check_compatible(
                 env.norm_stats, f"the bundle's normalisation and the {env.name} environment's"
             )
-            core = PolicyCore.from_bundle(bundle)
+            core = PolicyCore.from_bundle(bundle, temporal_ensemble=temporal_ensemble)
+            check_env_observation(env, core)
             controllers[POLICY] = PolicyController.build(core, start_idx, action_repeat, execute_steps)
         for name in baselines:
             if name == NOOP:
@@ -809,8 +877,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--vision-check",
         action="store_true",
-        help="also run the policy with every environment's point cloud (or goal) swapped for another "
-        "environment's at every step (policy-shuffled) and with an empty cloud (policy-zeroed); needs --batch >= 2",
+        help="also run the policy with every environment's point cloud (or goal) and camera images swapped "
+        "for another environment's at every step (policy-shuffled) and with an empty cloud and black images "
+        "(policy-zeroed); needs --batch >= 2",
+    )
+    p.add_argument(
+        "--temporal-ensemble",
+        action="store_true",
+        help="ACT bundles only: act at every step with the temporal ensemble of the chunks predicted for it "
+        "(ACT's --temporal_agg) instead of executing each chunk to its end",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
@@ -835,11 +910,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "--bundle is required to evaluate the policy (or drop 'policy' from --controllers)"
             )
         bundle = load_bundle(args.bundle) if args.bundle and POLICY in controllers else None
-        env = sim.make(args.task, config_lib.apply_overrides(sim.default_config(args.task), args.overrides))
+        task_config = config_lib.apply_overrides(sim.default_config(args.task), args.overrides)
+        env = sim.make(args.task, with_bundle_cameras(task_config, bundle))
         evaluator = Evaluator.for_bundle(
             env, bundle, args.batch, baselines=[c for c in controllers if c != POLICY],
             start_idx=args.action_execute_start_idx, action_repeat=args.action_repeat,
             execute_steps=args.execute_steps, max_steps=args.max_steps,
+            temporal_ensemble=args.temporal_ensemble,
         )  # fmt: skip
         print(f"compiling the rollout program (batch {args.batch}) ...", file=sys.stderr)
         evaluator.compile(None if bundle is None else bundle.params)
@@ -853,7 +930,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     extra = {"execution": {"action_execute_start_idx": args.action_execute_start_idx,
                            "action_repeat": args.action_repeat, "execute_steps": args.execute_steps,
-                           "max_steps": evaluator.max_steps},
+                           "max_steps": evaluator.max_steps, "temporal_ensemble": args.temporal_ensemble},
              "bundle": args.bundle}  # fmt: skip
     reports = write_outputs(env, results, args.out, extra=extra, title=f"{args.task}, seeds {args.seed}+")
     print(eval_stats.format_table(reports))

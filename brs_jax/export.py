@@ -1,6 +1,6 @@
 """``python -m brs_jax.export --workdir RUN --out BUNDLE``: turn a training checkpoint into an inference bundle
-(params or EMA params, ModelConfig, NormStats, format version) that the server and the evaluator load with
-``brs_jax.checkpoint.load_bundle`` without any training state."""
+(params or EMA params, the model config and its family — WB-VIMA, RGB-DP or ACT —, NormStats, format version)
+that the server and the evaluator load with ``brs_jax.checkpoint.load_bundle`` without any training state."""
 
 from __future__ import annotations
 
@@ -60,7 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except checkpoint.CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"wrote {args.out} (step {bundle.meta['step']}, {'EMA' if bundle.meta['ema'] else 'raw'} params)")
+    params = "EMA" if bundle.meta["ema"] else "raw"
+    print(f"wrote {args.out} ({bundle.family} model, step {bundle.meta['step']}, {params} params)")
     return 0
 
 

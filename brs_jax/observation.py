@@ -33,6 +33,7 @@ BASE_VEL_MARGIN = 0.5  # a fraction of layout.BASE_VEL_LIMIT
 GRIPPER_MARGIN_MM = 10.0
 MAX_ARM_COLUMNS = 64  # arms may carry extra columns (the reference reads the first 6)
 _FLOATS = ("float16", "float32", "float64")  # the wire's float dtypes, accepted and converted to float32
+MODALITIES = ("pointcloud", "goal", "image")  # what carries the scene: a cloud, a goal vector, camera images
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -104,27 +105,33 @@ PHYSICAL_RANGES: types.MappingProxyType[str, Range] = types.MappingProxyType(
 @dataclasses.dataclass(frozen=True)
 class ObsSpec:
     """What one raw observation step must hold for a model: proprioception always; the point cloud
-    (≤ ``max_points`` points) or the goal (``goal_dim``), depending on the modality; and the image
-    ``rgb/<camera>`` (H, W, 3) uint8 of each of ``cameras``."""
+    (≤ ``max_points`` points) or the goal (``goal_dim``), depending on the modality (``"image"``: neither,
+    the image models); and the image ``rgb/<camera>`` (H, W, 3) uint8 of each of ``cameras``, of exactly
+    ``image_size`` (H, W) when that is given (a model compiled for one size)."""
 
-    modality: str  # "pointcloud" or "goal"
+    modality: str  # "pointcloud", "goal" or "image"
     max_points: int = layout.NUM_POINTS
     goal_dim: int = 3
     cameras: tuple[str, ...] = ()
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
-        if self.modality not in ("pointcloud", "goal"):
-            raise ValueError(f"ObsSpec.modality must be 'pointcloud' or 'goal', got {self.modality!r}")
+        if self.modality not in MODALITIES:
+            raise ValueError(f"ObsSpec.modality must be one of {MODALITIES}, got {self.modality!r}")
         if any(c not in layout.CAMERAS for c in self.cameras):
             raise ValueError(f"ObsSpec.cameras={self.cameras}: expected names of {layout.CAMERAS}")
+        if self.modality == "image" and not self.cameras:
+            raise ValueError("ObsSpec(modality='image') needs the cameras whose images it reads")
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
+            raise ValueError(f"ObsSpec.image_size={self.image_size}: expected (H, W) of positive sizes")
 
     @property
     def required(self) -> tuple[str, ...]:
-        extra = (
-            (layout.POINTCLOUD_XYZ, layout.POINTCLOUD_RGB)
-            if self.modality == "pointcloud"
-            else (layout.GOAL,)
-        )
+        extra = {
+            "pointcloud": (layout.POINTCLOUD_XYZ, layout.POINTCLOUD_RGB),
+            "goal": (layout.GOAL,),
+            "image": (),
+        }[self.modality]
         return (*layout.PROP_KEYS, *extra, *(layout.rgb_key(c) for c in self.cameras))
 
     @property
@@ -142,14 +149,17 @@ class ObsSpec:
             out[layout.POINTCLOUD_XYZ] = {"shape": ["M", 3], "dtype": "float32", "required": True}
             out[layout.POINTCLOUD_RGB] = {"shape": ["M", 3], "dtype": "uint8", "required": True}
             out[layout.POINTCLOUD_MASK] = {"shape": ["M"], "dtype": "bool", "required": False}
-        else:
+        elif self.modality == "goal":
             out[layout.GOAL] = {"shape": [self.goal_dim], "dtype": "float32", "required": True}
+        image_shape = ["H", "W"] if self.image_size is None else list(self.image_size)
         for c in self.cameras:
-            out[layout.rgb_key(c)] = {"shape": ["H", "W", 3], "dtype": "uint8", "required": True}
+            out[layout.rgb_key(c)] = {"shape": [*image_shape, 3], "dtype": "uint8", "required": True}
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        extra = {"cameras": list(self.cameras)} if self.cameras else {}
+        extra: dict[str, Any] = {"cameras": list(self.cameras)} if self.cameras else {}
+        if self.image_size is not None:
+            extra["image_size"] = list(self.image_size)
         return {"modality": self.modality, "max_points": self.max_points, "goal_dim": self.goal_dim,
                 **extra, "keys": self.describe()}  # fmt: skip
 
@@ -231,11 +241,19 @@ def validate_observation(raw: Mapping[str, Any], spec: ObsSpec) -> dict[str, np.
     for c in spec.cameras:
         key = layout.rgb_key(c)
         img = np.asarray(raw[key])
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+        size = "(H, W, 3)" if spec.image_size is None else f"{(*spec.image_size, 3)}"
+        if (
+            img.dtype != np.uint8
+            or img.ndim != 3
+            or img.shape[-1] != 3
+            or (spec.image_size is not None and img.shape[:2] != tuple(spec.image_size))
+        ):
             raise ProtocolError(
-                BAD_OBSERVATION, f"obs/{key}", f"expected uint8 of shape (H, W, 3), got {img.dtype.name} {tuple(img.shape)}"
+                BAD_OBSERVATION, f"obs/{key}", f"expected uint8 of shape {size}, got {img.dtype.name} {tuple(img.shape)}"
             )  # fmt: skip
         out[key] = img
+    if spec.modality == "image":
+        return out
     if spec.modality == "goal":
         a = np.asarray(raw[layout.GOAL])
         if a.shape != (spec.goal_dim,):

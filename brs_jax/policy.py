@@ -1,20 +1,36 @@
 """The one bridge from a bundle and raw observations (``docs/architecture.md`` §1) to action chunks, used by
 the inference server, the simulated evaluation and the hardware process alike.
 
-Three layers, all built from a bundle by :meth:`PolicyCore.from_bundle`:
+Three layers, all built from a bundle by :meth:`PolicyCore.from_bundle` (which picks the core of the bundle's
+model family, ``Bundle.family``):
 
-* :class:`PolicyCore` — pure, jittable, vmappable functions over ``(params, state, raw_obs, keys)`` with a
-  leading batch axis B: normalise proprioception (``NormStats.normalize_prop``), the point cloud
-  (``pointcloud_ops.preprocess_pointcloud`` with the crop box ``norm_stats.pcd_xyz_min/max``) or the goal
-  (``NormStats.normalize_goal``); encode only the newest step; keep the previous T_o − 1 steps' tokens in
-  the :class:`PolicyState`; sample; return the normalised (B, T_a, 21) chunk and its un-normalised parts.
-  No host callbacks, so they run inside ``lax.scan`` over a batch of environments; :meth:`PolicyCore.reset`
-  clears the history of the environments that ended. :meth:`PolicyCore.prepare` computes the sampler's
-  parameter-only constants once per checkpoint (``diffusion.sampler_constants``), a typed structure passed
-  beside the params.
+* a **core** — pure, jittable, vmappable functions over ``(params, state, raw_obs, keys)`` with a leading
+  batch axis B: normalise the observation, keep the history of the previous T_o − 1 steps in a state pytree,
+  decode, return the normalised (B, T_a, 21) chunk and its un-normalised parts. No host callbacks, so they
+  run inside ``lax.scan`` over a batch of environments; ``reset`` clears the state of the environments that
+  ended. Every core has the interface the :class:`Engine` and the evaluator use (``obs_spec``,
+  ``point_buckets``, ``init_state``, ``reset``, ``prepare``, ``normalize``, ``act_normalized``,
+  ``observe_normalized``, ``act``, ``observe``, ``action_horizon``, ``obs_window``); its state is a pytree
+  whose leaves all have the batch axis first and that has a ``count`` (B,) int32 of the observations seen
+  this episode (0 = fresh: the next step fills the history).
+
+  - :class:`PolicyCore` (WB-VIMA and its variants): proprioception (``NormStats.normalize_prop``), the point
+    cloud (``pointcloud_ops.preprocess_pointcloud`` with the crop box ``norm_stats.pcd_xyz_min/max``) or the
+    goal (``NormStats.normalize_goal``); only the newest step is encoded, the previous steps' tokens are kept
+    in the :class:`PolicyState`; :meth:`PolicyCore.prepare` computes the sampler's parameter-only constants
+    once per checkpoint (``diffusion.sampler_constants``), a typed structure passed beside the params.
+  - :class:`ImageCore` (RGB-DP and ACT, ``models.heads``): proprioception and the camera images
+    ``rgb/<camera>`` → ``image/<camera>`` (``normalize.normalize_image``); the :class:`WindowState` keeps the
+    previous T_o − 1 normalised steps and the family's ``policy_head(cfg).act`` decodes the whole window
+    (RGB-DP: DDIM over the flat UNet; ACT: one forward pass, T_o = 1, so no history). With
+    ``temporal_ensemble`` (ACT's ``--temporal_agg``, off by default) the state also holds
+    ``act.EnsembleBuffer`` and every ``act`` returns a chunk of **one** action, the ensemble of every chunk
+    predicted for this step: ``action_horizon`` is 1, so the evaluator's schedule and the robot's chunk
+    runner execute it and ask again at the next 10 Hz step, as ACT does (one query per control step).
+
 * :class:`Engine` — the bundle's prepared params and the core's programs compiled ahead of time for each
   (batch bucket, cloud bucket); ``run`` takes a batch of validated numpy observations and the sessions'
-  histories and returns numpy. The server (``brs_jax.serve``) batches its clients through one.
+  states (a numpy pytree) and returns numpy. The server (``brs_jax.serve``) batches its clients through one.
 * :class:`Policy` — one episode on this host over a batch-1 :class:`Engine`: ``act(raw_obs) -> {part:
   (T_a, d)}`` and ``reset()``; raw observations are validated first
   (:func:`brs_jax.observation.validate_observation`), so bad input fails with the field's name.
@@ -26,12 +42,13 @@ bit-identical); the engine passes them precomputed.
 Episode start: the reference fills its T_o = 2 history with two consecutive reads 0.1 s apart before the
 first inference (``wbvima_spec.md`` e.1). Here :meth:`Policy.observe` pushes a read without sampling, so
 ``observe(o_0); act(o_1)`` is exactly the reference's start. When the first call of an episode is ``act``
-(only one observation exists), the missing earlier steps repeat that first observation's tokens — what two
-reads of a robot standing still give.
+(only one observation exists), the missing earlier steps repeat that first observation (its tokens for
+WB-VIMA) — what two reads of a robot standing still give.
 
 Randomness: each batch element has its own key, used as is by the sampler
-(``diffusion.sample_from_tokens``), so a chunk never depends on what else is in the batch, and
-``fold_in(key, POINTCLOUD_KEY_SALT)`` draws the random downsampling (``downsample="random"``).
+(``diffusion.sample_from_tokens``; the image families' ``act`` on that element alone), so a chunk never
+depends on what else is in the batch, and ``fold_in(key, POINTCLOUD_KEY_SALT)`` draws the random
+downsampling (``downsample="random"``).
 """
 
 from __future__ import annotations
@@ -49,8 +66,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from brs_jax import diffusion, layout, networks
-from brs_jax.checkpoint import Bundle, load_bundle
+from brs_jax.checkpoint import DEFAULT_FAMILY, Bundle, load_bundle
 from brs_jax.diffusion import SamplerConstants
+from brs_jax.models import act as act_model
+from brs_jax.models import heads
+from brs_jax.models.act import ACTConfig
+from brs_jax.models.rgb_dp import RGBDPConfig
 from brs_jax.networks import ModelConfig, Params
 from brs_jax.normalize import NormStats, normalize_image
 from brs_jax.observation import ObsSpec, validate_observation
@@ -70,6 +91,16 @@ class PolicyState(NamedTuple):
     count: jax.Array
 
 
+class WindowState(NamedTuple):
+    """An image family's per-environment history (:class:`ImageCore`): the previous T_o − 1 normalised steps
+    ``{prop, image/<camera>: (B, T_o − 1, …)}``, oldest first; the observations seen this episode (B,)
+    int32; and ACT's temporal-ensembling buffer (``act.EnsembleBuffer``, leaves (B, …)) or ``()``."""
+
+    history: dict[str, jax.Array]
+    count: jax.Array
+    ensemble: Any
+
+
 class ActionChunk(NamedTuple):
     """The model's normalised chunk (…, T_a, 21) and its raw parts {ACTION_KEYS: (…, T_a, d)} (grippers as
     the [0, 1] closedness command, see ``NormStats.unnormalize_actions``)."""
@@ -78,9 +109,70 @@ class ActionChunk(NamedTuple):
     parts: dict[str, Any]
 
 
+def _next_count(count: jax.Array) -> jax.Array:
+    return jnp.minimum(count + 1, jnp.iinfo(jnp.int32).max - 1)
+
+
+class _CoreBase:
+    """What every core shares: equality by value (so that policies of equal bundles share compiled code;
+    NormStats compares by identity), reset, the raw → chunk wrappers and the proprioception/image part of
+    normalisation. Subclasses are frozen dataclasses with ``model`` and ``norm_stats`` fields."""
+
+    model: Any
+    norm_stats: NormStats
+    cameras: tuple[str, ...]
+
+    def _identity(self) -> tuple:
+        names = [f.name for f in dataclasses.fields(self) if f.name != "norm_stats"]  # type: ignore[arg-type]
+        stats = json.dumps(self.norm_stats.to_dict(), sort_keys=True, default=str)
+        return (type(self).__name__, *(getattr(self, n) for n in names), stats)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _CoreBase) and self._identity() == other._identity()
+
+    def __hash__(self) -> int:
+        return hash(self._identity())
+
+    @property
+    def history_len(self) -> int:
+        return self.model.obs_window - 1
+
+    @property
+    def obs_window(self) -> int:
+        return self.model.obs_window
+
+    def reset(self, state: Any, where: jax.Array | None = None) -> Any:
+        """Clear the state of the elements where ``where`` (B,) is True (all when None)."""
+        if where is None:
+            return jax.tree.map(jnp.zeros_like, state)
+        w = jnp.asarray(where, bool)
+
+        def clear(x: jax.Array) -> jax.Array:
+            return jnp.where(w.reshape(-1, *(1,) * (x.ndim - 1)), jnp.zeros_like(x), x).astype(x.dtype)
+
+        return jax.tree.map(clear, state)
+
+    def _normalize_prop_images(self, raw: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+        out = {"prop": self.norm_stats.normalize_prop({k: raw[k] for k in layout.PROP_KEYS})}
+        for c in self.cameras:
+            out[layout.image_key(c)] = normalize_image(raw[layout.rgb_key(c)], layout.rgb_key(c))
+        return out
+
+    # --- raw observation → chunk (each core defines normalize, observe_normalized, act_normalized) ---
+    def observe(self, params: Params, state: Any, raw: Mapping[str, jax.Array], keys: jax.Array) -> Any:
+        """Push raw observations (B, …) into the history without sampling."""
+        return self.observe_normalized(params, state, self.normalize(raw, keys))  # type: ignore[attr-defined]
+
+    def act(
+        self, params: Params, state: Any, raw: Mapping[str, jax.Array], keys: jax.Array
+    ) -> tuple[ActionChunk, Any]:
+        """Raw observations (B, …) and keys (B,) → (the chunk, the next state)."""
+        return self.act_normalized(params, state, self.normalize(raw, keys), keys)  # type: ignore[attr-defined]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
-class PolicyCore:
-    """Pure policy functions for one model and its normalisation. ``jax.jit(core.act)`` etc.
+class PolicyCore(_CoreBase):
+    """Pure policy functions for one WB-VIMA model and its normalisation. ``jax.jit(core.act)`` etc.
 
     Raw observations carry a leading batch axis B: proprioception (B, d) (grippers (B,)), the cloud
     (B, M, 3) xyz float32 / rgb uint8 and an optional (B, M) mask, or the goal (B, G). Clouds with M ≤ N
@@ -93,6 +185,7 @@ class PolicyCore:
     downsample: Literal["fps", "random"] = "fps"
     # Cameras whose raw images rgb/<camera> the model reads, as image/<camera> (normalize.normalize_image).
     cameras: tuple[str, ...] = ()
+    family = DEFAULT_FAMILY  # a class constant, not a field
 
     def __post_init__(self) -> None:
         if self.downsample not in ("fps", "random"):
@@ -106,30 +199,20 @@ class PolicyCore:
                     f"{self.model.goal_dim}"
                 )
 
-    @classmethod
-    def from_bundle(cls, bundle: Bundle, downsample: Literal["fps", "random"] = "fps") -> PolicyCore:
-        return cls(bundle.model_config, bundle.norm_stats, downsample)
+    @staticmethod
+    def from_bundle(
+        bundle: Bundle, downsample: Literal["fps", "random"] = "fps", *, temporal_ensemble: bool = False
+    ) -> Core:
+        """The core of the bundle's model family: a :class:`PolicyCore` for WB-VIMA, an :class:`ImageCore`
+        for RGB-DP and ACT (``temporal_ensemble``: ACT only, see the module docstring)."""
+        return core_for(bundle, downsample, temporal_ensemble=temporal_ensemble)
 
-    # Equal by value (NormStats compares by identity), so that policies of equal bundles share compiled code.
-    def _identity(self) -> tuple:
-        return (
-            self.model,
-            self.downsample,
-            self.cameras,
-            json.dumps(self.norm_stats.to_dict(), sort_keys=True, default=str),
-        )
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, PolicyCore) and self._identity() == other._identity()
-
-    def __hash__(self) -> int:
-        return hash(self._identity())
+    @property
+    def action_horizon(self) -> int:
+        """Actions in each chunk ``act`` returns."""
+        return self.model.action_horizon
 
     # --- shapes ---------------------------------------------------------------------------------------
-    @property
-    def history_len(self) -> int:
-        return self.model.obs_window - 1
-
     def obs_spec(self, max_points: int | None = None) -> ObsSpec:
         """The raw-observation contract of this model (clouds of at most ``max_points`` points)."""
         n = self.model.num_points
@@ -151,16 +234,6 @@ class PolicyCore:
         shape = (batch_size, self.history_len, cfg.tokens_per_step, cfg.embed_dim)
         return PolicyState(jnp.zeros(shape, jnp.float32), jnp.zeros((batch_size,), jnp.int32))
 
-    def reset(self, state: PolicyState, where: jax.Array | None = None) -> PolicyState:
-        """Clear the history of the elements where ``where`` (B,) is True (all when None)."""
-        if where is None:
-            return jax.tree.map(jnp.zeros_like, state)
-        w = jnp.asarray(where, bool)
-        return PolicyState(
-            jnp.where(w[:, None, None, None], 0.0, state.tokens).astype(state.tokens.dtype),
-            jnp.where(w, 0, state.count).astype(state.count.dtype),
-        )
-
     def prepare(self, params: Params) -> SamplerConstants:
         """The sampler's parameter-only constants of ``params``, for a process that samples many times from
         one checkpoint (:class:`Engine`); the same functions compute them, only once."""
@@ -172,9 +245,7 @@ class PolicyCore:
         (B, G) (``docs/architecture.md`` §2 without the T axis), and ``image/<camera>`` (B, H, W, 3) of
         ``cameras``. ``keys`` (B,) are used only by random downsampling."""
         ns, cfg = self.norm_stats, self.model
-        out = {"prop": ns.normalize_prop({k: raw[k] for k in layout.PROP_KEYS})}
-        for c in self.cameras:
-            out[layout.image_key(c)] = normalize_image(raw[layout.rgb_key(c)], layout.rgb_key(c))
+        out = self._normalize_prop_images(raw)
         if cfg.obs_modality == "goal":
             out["goal"] = ns.normalize_goal(raw[layout.GOAL])
             return out
@@ -207,7 +278,7 @@ class PolicyCore:
 
     @staticmethod
     def _advance(window: jax.Array, state: PolicyState) -> PolicyState:
-        return PolicyState(window[:, 1:], jnp.minimum(state.count + 1, jnp.iinfo(jnp.int32).max - 1))
+        return PolicyState(window[:, 1:], _next_count(state.count))
 
     def observe_normalized(
         self, params: Params, state: PolicyState, obs: Mapping[str, jax.Array]
@@ -234,17 +305,127 @@ class PolicyCore:
         chunk = ActionChunk(actions, self.norm_stats.unnormalize_actions(actions))
         return chunk, self._advance(window, state)
 
-    # --- raw observation → chunk ----------------------------------------------------------------------
-    def observe(
-        self, params: Params, state: PolicyState, raw: Mapping[str, jax.Array], keys: jax.Array
-    ) -> PolicyState:
-        return self.observe_normalized(params, state, self.normalize(raw, keys))
 
-    def act(
-        self, params: Params, state: PolicyState, raw: Mapping[str, jax.Array], keys: jax.Array
-    ) -> tuple[ActionChunk, PolicyState]:
-        """Raw observations (B, …) and keys (B,) → (the chunk, the next state)."""
-        return self.act_normalized(params, state, self.normalize(raw, keys), keys)
+@dataclasses.dataclass(frozen=True, eq=False)
+class ImageCore(_CoreBase):
+    """Pure policy functions of an image family (RGB-DP, ACT: ``models.heads``) and its normalisation.
+
+    Raw observations (B, …): proprioception and ``rgb/<camera>`` (B, H, W, 3) uint8 of the model's
+    ``cameras`` at its ``image_size`` (the env's or robot's cameras must render that size: the encoders run on
+    any size, but the model learnt one). ``downsample`` is unused (no point cloud); it is kept so every core
+    describes itself alike.
+    """
+
+    model: RGBDPConfig | ACTConfig
+    norm_stats: NormStats
+    temporal_ensemble: bool = False
+    downsample: Literal["fps", "random"] = "fps"
+
+    def __post_init__(self) -> None:
+        if self.temporal_ensemble and not isinstance(self.model, ACTConfig):
+            raise ValueError(f"temporal ensembling is ACT's (--temporal_agg); this is a {self.family} model")
+
+    @property
+    def family(self) -> str:
+        return heads.policy_head(self.model).family
+
+    @property
+    def cameras(self) -> tuple[str, ...]:  # type: ignore[override]
+        return tuple(self.model.cameras)
+
+    @property
+    def action_horizon(self) -> int:
+        """Actions in each chunk ``act`` returns: the model's, or 1 when ensembling."""
+        return 1 if self.temporal_ensemble else self.model.action_horizon
+
+    def obs_spec(self, max_points: int | None = None) -> ObsSpec:
+        """The raw-observation contract: proprioception and the cameras' images (``max_points`` unused)."""
+        return ObsSpec("image", max_points=0, cameras=self.cameras, image_size=tuple(self.model.image_size))
+
+    def point_buckets(self, max_points: int) -> tuple[int, ...]:
+        return (0,)
+
+    def _step_shapes(self) -> dict[str, tuple[int, ...]]:
+        """One normalised step's arrays without the batch axis."""
+        h, w = self.model.image_size
+        return {"prop": (layout.PROP_DIM,), **{layout.image_key(c): (h, w, 3) for c in self.cameras}}
+
+    def init_state(self, batch_size: int) -> WindowState:
+        history = {
+            k: jnp.zeros((batch_size, self.history_len, *shape), jnp.float32)
+            for k, shape in self._step_shapes().items()
+        }
+        ensemble = act_model.ensemble_init(self.model, batch_size) if self.temporal_ensemble else ()
+        return WindowState(history, jnp.zeros((batch_size,), jnp.int32), ensemble)
+
+    def prepare(self, params: Params) -> tuple:
+        """Nothing: the families' ``act`` take no precomputed constants (``models.heads``)."""
+        return ()
+
+    def normalize(self, raw: Mapping[str, jax.Array], keys: jax.Array) -> dict[str, jax.Array]:
+        """Raw observations (B, …) → one normalised step: prop (B, 21) and ``image/<camera>`` (B, H, W, 3)
+        float32 in [0, 1] (``keys`` unused)."""
+        return self._normalize_prop_images(raw)
+
+    def _window(self, state: WindowState, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+        """{name: (B, T_o, …)}: the history with the newest step appended; a fresh element's history repeats
+        the newest step."""
+        fresh = state.count == 0
+
+        def join(history: jax.Array, new: jax.Array) -> jax.Array:
+            new = jnp.asarray(new, jnp.float32)[:, None]
+            f = fresh.reshape(-1, *(1,) * (history.ndim - 1))
+            return jnp.concatenate([jnp.where(f, new, history), new], axis=1)
+
+        return {k: join(h, obs[k]) for k, h in state.history.items()}
+
+    @staticmethod
+    def _advance(window: dict[str, jax.Array], state: WindowState, ensemble: Any) -> WindowState:
+        return WindowState({k: v[:, 1:] for k, v in window.items()}, _next_count(state.count), ensemble)
+
+    def observe_normalized(
+        self, params: Params, state: WindowState, obs: Mapping[str, jax.Array]
+    ) -> WindowState:
+        """Push a normalised step into the history without acting (the ensemble is untouched)."""
+        return self._advance(self._window(state, obs), state, state.ensemble)
+
+    def act_normalized(
+        self,
+        params: Params,
+        state: WindowState,
+        obs: Mapping[str, jax.Array],
+        keys: jax.Array,
+        constants: Any = None,
+    ) -> tuple[ActionChunk, WindowState]:
+        """Push a normalised step and decode each element's window with its own key: the family's chunk,
+        or with ``temporal_ensemble`` the one ensembled action (B, 1, 21). ``constants`` is unused."""
+        window = self._window(state, obs)
+        decode = heads.policy_head(self.model).act
+
+        def one(w: dict[str, jax.Array], k: jax.Array) -> jax.Array:
+            return decode(self.model, params, {n: x[None] for n, x in w.items()}, k)[0]
+
+        actions = jax.vmap(one)(window, keys)
+        ensemble = state.ensemble
+        if self.temporal_ensemble:
+            action, ensemble = act_model.ensemble_step(self.model, ensemble, actions)
+            actions = action[:, None]
+        chunk = ActionChunk(actions, self.norm_stats.unnormalize_actions(actions))
+        return chunk, self._advance(window, state, ensemble)
+
+
+Core = PolicyCore | ImageCore  # what PolicyCore.from_bundle returns
+
+
+def core_for(
+    bundle: Bundle, downsample: Literal["fps", "random"] = "fps", *, temporal_ensemble: bool = False
+) -> Core:
+    """The core of ``bundle``'s model family (``Bundle.family``); see :meth:`PolicyCore.from_bundle`."""
+    if bundle.family == DEFAULT_FAMILY:
+        if temporal_ensemble:
+            raise ValueError("temporal ensembling is ACT's (--temporal_agg); the bundle is a wbvima model")
+        return PolicyCore(bundle.model_config, bundle.norm_stats, downsample)
+    return ImageCore(bundle.model_config, bundle.norm_stats, temporal_ensemble, downsample)
 
 
 # --- host-side batching (shared by Policy and the server) ------------------------------------------------
@@ -277,11 +458,15 @@ def batch_observations(
     observations: list[Mapping[str, np.ndarray]], modality: str, points: int, batch_size: int
 ) -> dict[str, np.ndarray]:
     """Validated observations → one (batch_size, …) numpy batch; clouds padded to ``points`` rows with
-    mask False, the batch padded by repeating the first observation (its results are discarded)."""
+    mask False, the batch padded by repeating the first observation (its results are discarded). Camera
+    images (``rgb/<camera>``, one spec's, so every observation has the same ones) are stacked as they are."""
     if not 0 < len(observations) <= batch_size:
         raise ValueError(f"need 1 to {batch_size} observations, got {len(observations)}")
     rows = list(observations) + [observations[0]] * (batch_size - len(observations))
-    out = {k: np.stack([o[k] for o in rows]) for k in layout.PROP_KEYS}
+    images = [layout.rgb_key(c) for c in layout.CAMERAS if layout.rgb_key(c) in rows[0]]
+    out = {k: np.stack([o[k] for o in rows]) for k in (*layout.PROP_KEYS, *images)}
+    if modality == "image":
+        return out
     if modality == "goal":
         out[layout.GOAL] = np.stack([o[layout.GOAL] for o in rows])
         return out
@@ -315,9 +500,15 @@ def dummy_observation(spec: ObsSpec) -> dict[str, np.ndarray]:
                                   for k in layout.PROP_KEYS}  # fmt: skip
     if spec.modality == "goal":
         obs[layout.GOAL] = np.zeros((spec.goal_dim,), np.float32)
-    else:
+    elif spec.modality == "pointcloud":
         obs[layout.POINTCLOUD_XYZ] = np.zeros((1, 3), np.float32)
         obs[layout.POINTCLOUD_RGB] = np.zeros((1, 3), np.uint8)
+    if spec.cameras and spec.image_size is None:
+        raise ValueError(
+            f"ObsSpec.cameras={spec.cameras} without an image_size: programs need one image size"
+        )
+    for c in spec.cameras:
+        obs[layout.rgb_key(c)] = np.zeros((*spec.image_size, 3), np.uint8)  # type: ignore[misc]
     return validate_observation(obs, spec)
 
 
@@ -340,10 +531,18 @@ def _executable(core: PolicyCore, method: str, treedef: Any, specs: tuple) -> An
 class BatchResult:
     normalized: np.ndarray | None  # (n, T_a, 21) for infer
     parts: dict[str, np.ndarray] | None
-    tokens: np.ndarray  # (n, T_o − 1, F, E) the sessions' new histories
-    count: np.ndarray  # (n,)
+    state: Any  # the sessions' new states: the core's state pytree of numpy arrays, leading axis n
     inference_ms: float
     bucket: int
+
+    @property
+    def count(self) -> np.ndarray:
+        """(n,) observations in each session's history."""
+        return np.asarray(self.state.count)
+
+    def row(self, i: int) -> Any:
+        """Session ``i``'s new state (no batch axis)."""
+        return jax.tree.map(lambda x: x[i], self.state)
 
 
 class Engine:
@@ -354,9 +553,10 @@ class Engine:
     step with the token cache, sample with the constants :meth:`PolicyCore.prepare` computed at start-up).
     Each program compiles on first use, or all of them ahead of time with :meth:`compile_all` (the server).
 
-    The engine needs of its core only the interface of :class:`PolicyCore` (``from_bundle``, ``obs_spec``,
-    ``point_buckets``, ``init_state``, ``prepare``, ``normalize``, ``act_normalized``,
-    ``observe_normalized``), so a policy head that decodes otherwise plugs in with a core of its own.
+    The engine needs of its core only the interface every core has (``obs_spec``, ``point_buckets``,
+    ``init_state``, ``prepare``, ``normalize``, ``act_normalized``, ``observe_normalized``): the core of the
+    bundle's family (:meth:`PolicyCore.from_bundle`). States travel as numpy pytrees of the core's state
+    type with a leading session axis (:meth:`fresh_states`, ``BatchResult.state``).
     """
 
     def __init__(
@@ -366,9 +566,10 @@ class Engine:
         batch_buckets: Sequence[int] = (1,),
         max_points: int | None = None,
         downsample: Literal["fps", "random"] = "fps",
+        temporal_ensemble: bool = False,
     ) -> None:
         self.bundle = bundle
-        self.core = PolicyCore.from_bundle(bundle, downsample)
+        self.core = PolicyCore.from_bundle(bundle, downsample, temporal_ensemble=temporal_ensemble)
         self.params = bundle.params
         self.constants = jax.block_until_ready(self.core.prepare(bundle.params))
         self.spec = self.core.obs_spec(max_points)
@@ -434,26 +635,32 @@ class Engine:
         return self
 
     # --- running --------------------------------------------------------------------------------------
-    @property
-    def history_shape(self) -> tuple[int, ...]:
-        cfg = self.bundle.model_config
-        return (self.core.history_len, cfg.tokens_per_step, cfg.embed_dim)
+    def fresh_states(self, n: int) -> Any:
+        """``n`` empty sessions' states: the core's state pytree of numpy arrays, leading axis n."""
+        return jax.tree.map(np.asarray, self.core.init_state(n))
 
-    def fresh_states(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        return np.zeros((n, *self.history_shape), np.float32), np.zeros((n,), np.int32)
+    def fresh_state(self) -> Any:
+        """One empty session's state (no batch axis)."""
+        return jax.tree.map(lambda x: x[0], self.fresh_states(1))
+
+    @staticmethod
+    def stack_states(states: Sequence[Any]) -> Any:
+        """Sessions' states (no batch axis) → one batched state for :meth:`run`."""
+        return jax.tree.map(lambda *xs: np.stack(xs), *states)
 
     def run(
         self,
         kind: str,
         observations: list[Mapping[str, np.ndarray]],
-        states: tuple[np.ndarray, np.ndarray],
+        states: Any,
         keys: np.ndarray,
         points: int,
         *,
         bucket: int | None = None,
     ) -> BatchResult:
         """One batch of ``kind`` ("infer" or "observe") for n ≤ max bucket validated observations of one
-        cloud bucket, with the sessions' states (tokens (n, …), counts (n,)) and keys (n, 2) uint32."""
+        cloud bucket, with the sessions' states (the core's state pytree, leading axis n) and keys (n, 2)
+        uint32."""
         n = len(observations)
         b = bucket_for(n, self.batch_buckets) if bucket is None else bucket
 
@@ -461,12 +668,11 @@ class Engine:
             return a if n == b else np.concatenate([a, np.repeat(a[:1], b - n, axis=0)])
 
         raw = batch_observations(observations, self.spec.modality, points, b)
-        tokens, count = pad(states[0]), pad(states[1])
+        state = jax.tree.map(pad, states)
         keys = pad(keys)
         normalize, step = self._normalize(b, points), self._step(kind, b)
         t = time.perf_counter()
         obs = normalize(raw, keys)
-        state = PolicyState(tokens, count)
         if kind == "infer":
             chunk, new = step(self.params, state, obs, keys, self.constants)
             chunk, new = jax.device_get((chunk, new))
@@ -475,7 +681,7 @@ class Engine:
             new = jax.device_get(step(self.params, state, obs))
             normalized = parts = None
         ms = 1e3 * (time.perf_counter() - t)
-        return BatchResult(normalized, parts, np.asarray(new.tokens[:n]), np.asarray(new.count[:n]), ms, b)
+        return BatchResult(normalized, parts, jax.tree.map(lambda x: np.asarray(x[:n]), new), ms, b)
 
 
 # --- the host-side policy -------------------------------------------------------------------------------
@@ -485,7 +691,8 @@ class Policy:
     ``raw_obs`` is one step of ``docs/architecture.md`` §1 (numpy). Clouds may have any number of points up
     to ``max_points`` (default 4·N); each cloud-size bucket compiles once, on first use (:meth:`warmup`
     compiles the N-point one ahead). Without a ``key`` each call draws one from the policy's seeded RNG.
-    The programs are the server's (a batch-1 :class:`Engine`).
+    The programs are the server's (a batch-1 :class:`Engine`), for any model family; ``temporal_ensemble``
+    (ACT only) makes every ``act`` return one ensembled action, to be called at every 10 Hz step.
     """
 
     def __init__(
@@ -495,8 +702,11 @@ class Policy:
         downsample: Literal["fps", "random"] = "fps",
         max_points: int | None = None,
         seed: int = 0,
+        temporal_ensemble: bool = False,
     ) -> None:
-        self.engine = Engine(bundle, max_points=max_points, downsample=downsample)
+        self.engine = Engine(
+            bundle, max_points=max_points, downsample=downsample, temporal_ensemble=temporal_ensemble
+        )
         self.bundle, self.core, self.spec = bundle, self.engine.core, self.engine.spec
         self.point_buckets = self.engine.point_buckets
         self._rng = np.random.default_rng(seed)
@@ -510,7 +720,7 @@ class Policy:
     @property
     def steps(self) -> int:
         """Observations pushed into the history this episode."""
-        return int(self._state[1][0])
+        return int(self._state.count[0])
 
     def reset(self) -> None:
         """Start a new episode (empty history)."""
@@ -520,7 +730,7 @@ class Policy:
         obs = validate_observation(raw_obs, self.spec)
         keys = (key_data(key) if key is not None else self._rng.integers(0, 2**32, 2, dtype=np.uint32))[None]
         res = self.engine.run(kind, [obs], self._state, keys, cloud_bucket(obs, self.point_buckets))
-        self._state = (res.tokens, res.count)
+        self._state = res.state
         return res
 
     def observe(self, raw_obs: Mapping[str, Any], key: Any = None) -> None:

@@ -1,8 +1,10 @@
 """The inference server: ``python -m brs_jax.serve --bundle DIR [--host 127.0.0.1 --port 8765]``.
 
 The robot streams raw observations over a websocket (msgpack, raw numpy buffers: ``brs_jax.protocol``,
-``docs/deployment.md``); the server keeps each client's observation history (token cache) and answers with
-the un-normalised action chunk split by part, with timing in every reply.
+``docs/deployment.md``); the server keeps each client's observation history (the policy core's state: the
+token cache of WB-VIMA, the previous normalised steps of RGB-DP, ACT's ensembling buffer) and answers with
+the un-normalised action chunk split by part, with timing in every reply. Any model family's bundle serves
+(``brs_jax.policy``); with ``--temporal-ensemble`` (ACT) each chunk is one ensembled action.
 
 * **Ahead of time.** At start-up the policy's :class:`~brs_jax.policy.Engine` compiles every program a
   request can need (``jax.jit(...).lower(...).compile()``) for each batch-size bucket (default 1, 2, 4, 8)
@@ -17,8 +19,8 @@ the un-normalised action chunk split by part, with timing in every reply.
   returns the stored reply instead of pushing the observation twice.
 * **Bad input** gets an ``error`` reply naming the field; it never reaches the worker, so other clients
   are not disturbed. A frame over ``--max-message-bytes`` closes its connection (code 1009). A step whose
-  actions or tokens come out non-finite is answered with an ``internal`` error and not stored: the
-  session's history stays what it was.
+  actions or state come out non-finite is answered with an ``internal`` error and not stored: the
+  session's state stays what it was.
 * **Bounded work.** At most ``--max-queue`` requests are outstanding (accepted, not yet answered) in the
   server and ``--max-session-queue`` per session; beyond that a request gets ``overloaded`` at once. Queued
   requests of a connection that closed are dropped unrun (a client that reconnects resends; ``seq`` makes
@@ -51,6 +53,7 @@ import numpy as np
 import brs_jax
 from brs_jax import config as config_lib
 from brs_jax import layout, protocol
+from brs_jax.observation import ObsSpec
 from brs_jax.policy import BatchResult, Engine, cloud_bucket
 
 log = logging.getLogger("brs_jax.serve")
@@ -74,6 +77,7 @@ class ServerConfig:
     max_queue: int = 256  # outstanding requests (all sessions) beyond this get an "overloaded" error
     max_session_queue: int = 8  # outstanding requests of one session beyond this get "overloaded"
     seed: int = 0  # server-side keys for requests that bring none
+    temporal_ensemble: bool = False  # ACT only: one ensembled action per chunk (ACT's --temporal_agg)
 
     def __post_init__(self) -> None:
         b = self.batch_buckets
@@ -101,8 +105,8 @@ class CompileCounter:
 # --- sessions and work items ------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Session:
-    tokens: np.ndarray
-    count: int
+    state: Any  # the engine's state of this session (Engine.fresh_state): its history
+    count: int  # observations in the history (state.count), the replies' "step"
     rng: np.random.Generator
     last_used: float
     last_seq: int | None = None
@@ -143,7 +147,7 @@ class PolicyServer:
         self.config = config
         self.compiles = compile_counter
         self._compiles_at_ready = compile_counter.count if compile_counter else 0
-        self.max_message_bytes = config.max_message_bytes or (engine.spec.max_points * 28 + 65536)
+        self.max_message_bytes = config.max_message_bytes or default_max_message_bytes(engine.spec)
         self._queue: queue.Queue = queue.Queue()
         # Requests accepted and not yet answered (or dropped), per session key: the loop adds, the worker
         # removes, under the lock.
@@ -164,6 +168,7 @@ class PolicyServer:
     def metadata(self) -> dict[str, Any]:
         cfg = self.engine.bundle.model_config
         meta = self.engine.bundle.meta
+        horizon = self.engine.core.action_horizon  # 1 for an ensembling ACT
         return {
             "type": protocol.METADATA,
             "protocol": protocol.PROTOCOL_VERSION,
@@ -174,12 +179,14 @@ class PolicyServer:
                 "device": str(jax.devices()[0]),
             },
             "bundle": {k: meta.get(k) for k in ("format", "version", "step", "ema", "created", "workdir")},
+            "family": self.engine.bundle.family,
             "model_config": config_lib.to_dict(cfg),
             "norm_stats": self.engine.bundle.norm_stats.to_dict(),
             "observation": self.engine.spec.to_dict(),
-            "actions": {k: [cfg.action_horizon, layout.ACTION_DIMS[k]] for k in layout.ACTION_KEYS},
+            "actions": {k: [horizon, layout.ACTION_DIMS[k]] for k in layout.ACTION_KEYS},
             "obs_window": cfg.obs_window,
-            "action_horizon": cfg.action_horizon,
+            "action_horizon": horizon,
+            "temporal_ensemble": self.config.temporal_ensemble,
             "policy_hz": layout.POLICY_HZ,
             "batch_buckets": list(self.engine.batch_buckets),
             "point_buckets": list(self.engine.point_buckets),
@@ -392,7 +399,7 @@ class PolicyServer:
         s = self._sessions.get(key)
         if s is None:
             s = Session(
-                np.zeros(self.engine.history_shape, np.float32),
+                self.engine.fresh_state(),
                 0,
                 np.random.default_rng(self._seed_seq.spawn(1)[0]),
                 time.monotonic(),
@@ -429,17 +436,14 @@ class PolicyServer:
                         protocol.STALE_SEQ, "seq", f"seq {req.seq} is older than the session's last seq {s.last_seq}", req.id))  # fmt: skip
                     continue
             if req.type == protocol.RESET:
-                s.tokens, s.count = np.zeros_like(s.tokens), 0
+                s.state, s.count = self.engine.fresh_state(), 0
                 self._finish(w, s, {"type": protocol.RESET, "step": 0})
                 continue
             groups[(req.type, w.points)].append((w, s))
         for (kind, points), items in groups.items():
             keys = np.stack([w.request.key if w.request.key is not None
                              else s.rng.integers(0, 2**32, 2, dtype=np.uint32) for w, s in items])  # fmt: skip
-            states = (
-                np.stack([s.tokens for _, s in items]),
-                np.asarray([s.count for _, s in items], np.int32),
-            )
+            states = self.engine.stack_states([s.state for _, s in items])
             res = self.engine.run(
                 "infer" if kind == protocol.INFER else "observe",
                 [w.request.obs for w, _ in items],
@@ -456,7 +460,7 @@ class PolicyServer:
                         protocol.INTERNAL, "", f"the policy produced non-finite values for this observation; "
                         f"nothing was stored, the session stays at step {s.count}", w.request.id))  # fmt: skip
                     continue
-                s.tokens, s.count = res.tokens[i], int(res.count[i])
+                s.state, s.count = res.row(i), int(res.count[i])
                 timing = {"queue_ms": 1e3 * (t_start - w.t_recv), "inference_ms": res.inference_ms,
                           "batch_size": len(items), "batch_bucket": res.bucket}  # fmt: skip
                 if kind == protocol.INFER:
@@ -478,9 +482,16 @@ class PolicyServer:
         self._reply_from_worker(work, reply)
 
 
+def default_max_message_bytes(spec: ObsSpec) -> int:
+    """Room for an observation of ``spec`` sent as float64 points (24 + 3 + 1 bytes each) and uint8 images,
+    plus 64 KiB for proprioception and the envelope."""
+    h, w = spec.image_size or (0, 0)
+    return spec.max_points * 28 + len(spec.cameras) * h * w * 3 + 65536
+
+
 def _finite(res: BatchResult, i: int) -> bool:
-    """Whether row ``i`` of a batch (its new tokens and, for infer, its actions) is all finite."""
-    arrays = [res.tokens[i]]
+    """Whether row ``i`` of a batch (its new state and, for infer, its actions) is all finite."""
+    arrays = [np.asarray(x) for x in jax.tree.leaves(res.row(i))]
     if res.normalized is not None and res.parts is not None:
         arrays += [res.normalized[i], *(v[i] for v in res.parts.values())]
     return all(bool(np.isfinite(a).all()) for a in arrays)
@@ -552,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--seed", type=int, default=d.seed, help="seed of the keys drawn for requests that send none"
     )
+    p.add_argument("--temporal-ensemble", action="store_true",
+                   help="ACT bundles only: answer every request with one action, the temporal ensemble of the "
+                   "chunks predicted for this step (ACT's --temporal_agg); send an observation every 10 Hz step")  # fmt: skip
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS,
                    help="logging level of the server's lines on stderr (DEBUG shows every dropped connection)")  # fmt: skip
     return p
@@ -578,7 +592,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         host=args.host, port=args.port, batch_buckets=args.batch_buckets, max_points=args.max_points,
         downsample=args.downsample, max_message_bytes=args.max_message_bytes, session_ttl_s=args.session_ttl,
         max_sessions=args.max_sessions, max_queue=args.max_queue, max_session_queue=args.max_session_queue,
-        seed=args.seed,
+        seed=args.seed, temporal_ensemble=args.temporal_ensemble,
     )  # fmt: skip
     counter = CompileCounter()
     t = time.perf_counter()
@@ -587,6 +601,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         batch_buckets=config.batch_buckets,
         max_points=config.max_points,
         downsample=config.downsample,
+        temporal_ensemble=config.temporal_ensemble,
     ).compile_all()
     log.info("compiled and warmed up %d programs in %.1f s", len(engine.compile_s), time.perf_counter() - t)
     server = PolicyServer(engine, config, counter)

@@ -22,6 +22,9 @@ from typing import Any
 from brs_jax import diffusion, networks
 from brs_jax.models import act, rgb_dp
 
+# Any family's config: the type names the family (``policy_head``); bundles store it with ``family``.
+PolicyConfig = networks.ModelConfig | rgb_dp.RGBDPConfig | act.ACTConfig
+
 
 @dataclasses.dataclass(frozen=True)
 class PolicyHead:
