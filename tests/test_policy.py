@@ -328,3 +328,24 @@ def test_a_spec_with_cameras_requires_and_checks_their_images(rng):
         validate_observation(o, ObsSpec("pointcloud", max_points=256))
     with pytest.raises(ValueError, match=r"ObsSpec\.cameras"):
         ObsSpec("pointcloud", cameras=("tail",))
+
+
+def test_an_image_spec_reads_proprioception_and_images_of_its_size_only(rng):
+    from brs_jax.observation import ObsSpec, validate_observation
+
+    spec = ObsSpec("image", max_points=0, cameras=("head",), image_size=(32, 48))
+    assert spec.required == (*layout.PROP_KEYS, "rgb/head") and spec.allowed == spec.required
+    assert spec.to_dict()["image_size"] == [32, 48]
+    assert spec.describe()["rgb/head"]["shape"] == [32, 48, 3]
+    o = {k: v for k, v in raw_obs(rng).items() if k in layout.PROP_KEYS}
+    o["rgb/head"] = np.zeros((32, 48, 3), np.uint8)
+    assert sorted(validate_observation(o, spec)) == sorted(spec.required)
+    with pytest.raises(ProtocolError, match="unknown key") as e:
+        validate_observation({**o, "pointcloud/xyz": np.zeros((4, 3), np.float32)}, spec)
+    assert e.value.field == "obs/pointcloud/xyz"
+    with pytest.raises(
+        ProtocolError, match=r"expected uint8 of shape \(32, 48, 3\), got uint8 \(48, 32, 3\)"
+    ):
+        validate_observation({**o, "rgb/head": np.zeros((48, 32, 3), np.uint8)}, spec)
+    with pytest.raises(ValueError, match="needs the cameras"):
+        ObsSpec("image")
