@@ -37,6 +37,7 @@ from brs_jax.protocol import ProtocolError
 from tests.fixtures import make_old_bundle
 from tests.fixtures.small_image_models import SMALL_ACT, SMALL_RGB_DP
 from tests.fixtures.small_model import TINY
+from tests.test_policy import raw_obs
 
 IMAGE = (32, 48)  # (H, W) of the head camera's image: pointcloud.head_rays=(48, 32)
 CAMS = ("head",)
@@ -74,16 +75,9 @@ def bundles(norm_stats):
 
 
 def image_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """One raw observation of an image model: proprioception inside the joint limits and a head image."""
-    return {
-        "odom/base_velocity": rng.uniform(-0.4, 0.4, 3).astype(np.float32),
-        "qpos/torso": rng.uniform(layout.TORSO_LOW, layout.TORSO_HIGH).astype(np.float32),
-        "qpos/left_arm": rng.uniform(layout.ARM_LOW, layout.ARM_HIGH).astype(np.float32),
-        "qpos/right_arm": rng.uniform(layout.ARM_LOW, layout.ARM_HIGH).astype(np.float32),
-        "qpos/left_gripper": np.float32(rng.uniform(0, 100)),
-        "qpos/right_gripper": np.float32(rng.uniform(0, 100)),
-        layout.rgb_key("head"): rng.integers(0, 256, (*IMAGE, 3), dtype=np.uint8),
-    }
+    """One raw observation of an image model: ``test_policy.raw_obs``'s proprioception and a head image."""
+    obs = {k: v for k, v in raw_obs(rng).items() if k in layout.PROP_KEYS}
+    return obs | {layout.rgb_key("head"): rng.integers(0, 256, (*IMAGE, 3), dtype=np.uint8)}
 
 
 def family_chunk(bundle: Bundle, window: list[dict], key: jax.Array) -> np.ndarray:
