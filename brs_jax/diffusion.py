@@ -329,11 +329,17 @@ def l1_metrics(
 
     Not jitted itself: it reuses the compiled ``sample_all_steps`` (jitting it would compile a second copy
     of the sampler); the rest is a handful of small ops. Jittable inside a caller's program too."""
-    pred = sample_all_steps(cfg, params, batch["obs"], key)
     actions, mask = _decoded(cfg, batch)
-    maskf = mask.astype(jnp.float32)
+    return chunk_l1(sample_all_steps(cfg, params, batch["obs"], key), actions, mask)
+
+
+def chunk_l1(pred: jax.Array, actions: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:
+    """:func:`l1_metrics`' formula for any predicted chunks ``pred`` (…, T_a, 21) against ``actions`` of
+    that shape and ``mask`` (…, T_a): per action key ``l1_<key>`` and their sum ``l1`` (every family's
+    validation L1, ``brs_jax.train``)."""
+    maskf = jnp.asarray(mask, jnp.float32)
     denom = jnp.maximum(jnp.sum(maskf), 1.0)
-    ta = cfg.action_horizon
+    ta = pred.shape[-2]
     out = {}
     for k in layout.ACTION_KEYS:
         sl = layout.ACTION_SLICES[k]

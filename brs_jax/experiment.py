@@ -15,6 +15,7 @@ from pathlib import Path
 
 from brs_jax import config as config_lib
 from brs_jax.data import DataConfig
+from brs_jax.models.act import ACTConfig
 from brs_jax.models.rgb_dp import RGBDPConfig
 from brs_jax.networks import ModelConfig
 
@@ -85,9 +86,10 @@ class EvalConfig:
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     """One training run: what model, on what data, trained how. The model config's type is its family
-    (``models.heads.policy_head``): ``ModelConfig`` for WB-VIMA and its ablations, ``RGBDPConfig`` for RGB-DP."""
+    (``models.heads.policy_head``): ``ModelConfig`` for WB-VIMA and its ablations, ``RGBDPConfig`` for RGB-DP,
+    ``ACTConfig`` for ACT."""
 
-    model: ModelConfig | RGBDPConfig = dataclasses.field(default_factory=ModelConfig)
+    model: ModelConfig | RGBDPConfig | ACTConfig = dataclasses.field(default_factory=ModelConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)

@@ -1,12 +1,15 @@
-"""Training WB-VIMA: the pure train step, data-parallel sharding, validation and the loop behind
-``python -m brs_jax.train --config configs/X.py --workdir DIR [path=value ...]`` (the experiment config it
-trains is ``brs_jax.experiment.ExperimentConfig``).
+"""Training WB-VIMA (and the image baselines RGB-DP and ACT): the pure train step, data-parallel sharding,
+validation and the loop behind ``python -m brs_jax.train --config configs/X.py --workdir DIR [path=value ...]``
+(the experiment config it trains is ``brs_jax.experiment.ExperimentConfig``; the model config's family,
+``models.heads.policy_head``, gives the init, loss, actions and weight-decay mask, and the data windows'
+shape, :func:`model_windows`).
 
-The optimisation is the released code's (``wbvima_spec.md`` d): the DDPM noise-prediction loss of
-``diffusion.loss``, gradients clipped to global norm 1 with torch's ``1/(‖g‖ + 1e-6)`` factor, AdamW with
-betas (0.9, 0.999), eps 1e-8 and weight decay 0.1 on the GPT block matrices only
-(``networks.weight_decay_mask``), and a learning rate that starts at 5e-6, rises linearly to 7e-4 over 1000
-steps and follows a cosine back to 5e-6 at step 300k. An EMA of the weights is optional.
+The optimisation is the released code's (``wbvima_spec.md`` d): the family's loss (WB-VIMA's DDPM
+noise-prediction loss, ``diffusion.loss``), gradients clipped to global norm 1 with torch's
+``1/(‖g‖ + 1e-6)`` factor, AdamW with betas (0.9, 0.999), eps 1e-8 and weight decay 0.1 where the family's
+mask says (WB-VIMA: the GPT block matrices only, ``networks.weight_decay_mask``), and a learning rate that
+starts at 5e-6, rises linearly to 7e-4 over 1000 steps and follows a cosine back to 5e-6 at step 300k (the
+config files change these numbers). An EMA of the weights is optional.
 
 Every random number comes from keys derived from ``(train.seed, step)``, the loader is step-addressable and the
 checkpoint holds the optimizer state, so a resumed run is bitwise the run that was never interrupted.
@@ -33,7 +36,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from brs_jax import config as config_lib
-from brs_jax import diffusion, networks
+from brs_jax import diffusion
 from brs_jax.checkpoint import (
     BEST_METRIC,
     ITEM_CONFIG,
@@ -47,7 +50,7 @@ from brs_jax.checkpoint import (
     CheckpointStore,
     abstract_tree,
 )
-from brs_jax.data import DataError, TrainLoader
+from brs_jax.data import DataConfig, DataError, TrainLoader
 from brs_jax.experiment import ExperimentConfig, TrainConfig, load_experiment
 from brs_jax.metrics import MetricsWriter, write_config
 from brs_jax.models.heads import policy_head
@@ -250,25 +253,41 @@ def build_programs(cfg: ExperimentConfig, mesh: Mesh) -> Programs:
 
 
 # --- validation ----------------------------------------------------------------------------------------
-def make_val_step(model_cfg: networks.ModelConfig) -> Callable:
-    """``(params, batch, key) -> sums``: the denoising loss and ``diffusion.l1_metrics`` (sampled actions of
-    every obs step against the ground truth, normalised space) of one batch, weighted by its number of real
-    actions so that :func:`validate` can average over batches exactly."""
+# Each family's validation loss under its own name (WB-VIMA's and RGB-DP's is the DDPM loss).
+VAL_LOSS_NAME = {"wbvima": "diffusion_loss", "rgb_dp": "diffusion_loss", "act": "act_loss"}
+
+
+def make_val_step(model_cfg: Any) -> Callable:
+    """``(params, batch, key) -> sums`` of one batch, weighted by its number of real actions so that
+    :func:`validate` can average over batches exactly: the family's loss with ``train=False``
+    (:data:`VAL_LOSS_NAME`; ACT adds its ``kl``) and the L1 of the actions the policy would take
+    (``diffusion.chunk_l1``, normalised space). WB-VIMA's L1 is the reference's (``diffusion.l1_metrics``,
+    sampled chunks of every decoded obs step); RGB-DP's and ACT's is of ``act``'s chunk for the newest step
+    (DDIM samples, ACT's zero-latent chunk), the step their losses train."""
+    head = policy_head(model_cfg)
+    loss_name = VAL_LOSS_NAME[head.family]
 
     def val_step(params: Any, batch: Mapping[str, Any], key: jax.Array) -> dict[str, jax.Array]:
         loss_key, sample_key = jax.random.split(key)
-        count = jnp.sum(jnp.asarray(batch["pad_mask"][:, -model_cfg.decoded_steps :], jnp.float32))
-        loss, _ = diffusion.loss(model_cfg, params, batch, loss_key, train=False)
-        l1 = diffusion.l1_metrics(model_cfg, params, batch, sample_key)
-        return {"count": count, "diffusion_loss": loss * count} | {k: v * count for k, v in l1.items()}
+        loss, aux = head.loss(model_cfg, params, batch, loss_key, train=False)
+        sums = {loss_name: loss} | ({"kl": aux["kl"]} if "kl" in aux else {})
+        if head.family == "wbvima":
+            mask = jnp.asarray(batch["pad_mask"], bool)[:, -model_cfg.decoded_steps :]
+            l1 = diffusion.l1_metrics(model_cfg, params, batch, sample_key)
+        else:
+            pred = head.act(model_cfg, params, batch["obs"], sample_key)  # (B, T_a, 21), the newest step
+            mask = jnp.asarray(batch["pad_mask"], bool)[:, -1]
+            l1 = diffusion.chunk_l1(pred, jnp.asarray(batch["actions"], jnp.float32)[:, -1], mask)
+        count = jnp.sum(mask.astype(jnp.float32))
+        return {"count": count} | {k: v * count for k, v in (sums | l1).items()}
 
     return val_step
 
 
 def validate(val_step: Callable, params: Any, batches: Iterator[Any], key: jax.Array) -> dict[str, float]:
-    """``val/diffusion_loss``, the reference's ``val/l1_<key>`` and their sum ``val/l1``, as means over every
-    real (unpadded) action of the validation batches. Batch ``i`` always gets the key ``fold_in(key, i)``,
-    so numbers of different steps differ only by the params."""
+    """``val/<loss>`` (:data:`VAL_LOSS_NAME`), the reference's ``val/l1_<key>`` and their sum ``val/l1``, as
+    means over every real (unpadded) action of the validation batches. Batch ``i`` always gets the key
+    ``fold_in(key, i)``, so numbers of different steps differ only by the params."""
     total: dict[str, float] = {}
     for i, batch in enumerate(batches):
         sums = jax.device_get(val_step(params, batch, jax.random.fold_in(key, i)))
@@ -409,7 +428,7 @@ class _Validator:
 
 def _check_family(cfg: ExperimentConfig) -> None:
     """What a model family other than WB-VIMA needs of the run: the cameras it reads in the batches, and no
-    validation or evaluation hooks yet (the sampled-action L1 and the policy bridge are WB-VIMA's)."""
+    evaluation hooks yet (their bundles go through the policy bridge, which runs WB-VIMA models only)."""
     family = policy_head(cfg.model).family
     if family == "wbvima":
         return
@@ -419,11 +438,32 @@ def _check_family(cfg: ExperimentConfig) -> None:
             f"data.cameras={cfg.data.cameras}: the {family} model reads the images of {cameras} "
             f"(model.cameras); set data.cameras={list(cameras)}"
         )
-    if cfg.train.val_every > 0 or (cfg.eval.every > 0 and cfg.eval.hooks):
+    if cfg.eval.every > 0 and cfg.eval.hooks:
         raise config_lib.ConfigError(
-            f"model family {family!r}: validation and evaluation hooks run WB-VIMA models only so far; "
-            "set train.val_every=0 and eval.every=0"
+            f"model family {family!r}: evaluation hooks run WB-VIMA bundles only so far (eval.hooks="
+            f"{list(cfg.eval.hooks)}); set eval.every=0 (validation, train.val_every, runs every family)"
         )
+
+
+def model_windows(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with the data windows its model reads: ``data.obs_window`` and ``data.action_horizon`` set to
+    the model's ``obs_window`` and ``action_horizon`` (ACT's is its ``chunk_size``), so one window code
+    path (``data.windows``) serves every family. The model decides: a data value that is neither the
+    model's nor ``DataConfig``'s default contradicts it and is refused."""
+    defaults = DataConfig()
+    changes = {}
+    for name in ("obs_window", "action_horizon"):
+        want, got = getattr(cfg.model, name), getattr(cfg.data, name)
+        if got == want:
+            continue
+        if got != getattr(defaults, name):
+            raise config_lib.ConfigError(
+                f"data.{name}={got}, but the {policy_head(cfg.model).family} model reads {want} "
+                f"({type(cfg.model).__name__}.{name}); the data windows follow the model: leave data.{name} "
+                f"at its default or set it to {want}"
+            )
+        changes[name] = want
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **changes)) if changes else cfg
 
 
 def train(
@@ -440,8 +480,9 @@ def train(
     Raises :class:`TrainingDiverged` on a non-finite loss and ``CheckpointError`` for a workdir holding
     another run. SIGINT/SIGTERM save a checkpoint and return with ``interrupted=True``.
     """
-    tc = cfg.train
     _check_family(cfg)
+    cfg = model_windows(cfg)  # before anything reads cfg.data or saves the config
+    tc = cfg.train
     workdir = Path(workdir).absolute()
     mesh = make_mesh(devices)
     if tc.batch_size % mesh.size:
@@ -556,9 +597,10 @@ def train(
                 if do_val:
                     val_metrics = validator(inference_params(state))
                     writer.write(n, val_metrics)
+                    loss_key = f"val/{VAL_LOSS_NAME[policy_head(cfg.model).family]}"
                     writer.message(
                         f"step {n}: {BEST_METRIC} {val_metrics[BEST_METRIC]:.4g}, "
-                        f"val/diffusion_loss {val_metrics['val/diffusion_loss']:.4g}"
+                        f"{loss_key} {val_metrics[loss_key]:.4g}"
                     )
                 if do_save:  # before the hooks, so that a failing evaluation loses no training
                     save(state, n, val_metrics)

@@ -79,7 +79,8 @@ def _loop_reference(raw_episodes, stats, ep_id, start, t_o, t_a):
     return obs, chunk, mask
 
 
-@pytest.mark.parametrize("t_o,t_a", [(2, 8), (3, 4), (1, 1)])
+# (1, 100): ACT's chunk (ACTConfig.chunk_size) on episodes all shorter than it: mostly padding.
+@pytest.mark.parametrize("t_o,t_a", [(2, 8), (3, 4), (1, 1), (1, 100)])
 def test_loader_batches_match_the_spec_loop(tmp_path, t_o, t_a):
     path = tmp_path / "d.hdf5"
     synthetic.write_synthetic_training_file(
