@@ -5,8 +5,8 @@
 The paper uses "the recommended hyperparameters provided in Zhao et al." (``models/act.py``: CVAE encoder,
 ResNet-18 backbone, DETR encoder/decoder, L1 + KL). Kept from Zhao et al.: KL weight 10, latent 32, 8 heads,
 dropout 0.1, the feed-forward at 6.25 × the hidden width, weight decay 1e-4 on every parameter, no gradient
-clipping, no EMA, one observation step. Reduced or changed, each by
-measurement (below) or for the reason given:
+clipping, no EMA, one observation step. Reduced or changed, each by measurement (below) or for the reason
+given:
 
 * **chunk 20, not 100**: ACT's 100 actions are 2 s at its 50 Hz; the R1 policy runs at 10 Hz, where 100
   actions are 10 s, more than a whole expert episode (83 steps on average, docs/visuomotor.md), so every
@@ -19,8 +19,12 @@ measurement (below) or for the reason given:
 * **the head camera only**: ACT runs one backbone pass over all cameras, which needs one image size; the
   head's 40 × 64 ray grid shows the box, the wrists' are 16 × 24;
 * **lr 1e-4** (ACT: 1e-5, constant) with the point-cloud recipe's schedule (warm-up 100, cosine to 1e-6 at
-  step 6000): on a 16-demonstration collection 1e-5 barely moves the L1 in the steps this CPU affords
-  (measured below); 6000 steps at batch 32 are 192k samples, against ACT's ~10k steps at batch 8 (80k).
+  step 6000). Measured on 16 lift_box demonstrations with images (1331 steps, collector seeds 0–15), this
+  recipe, 300 steps at batch 32 (lr ≈ constant: cosine over 6000): 1e-5 takes the training L1 from 0.49
+  (step 25) to 0.18 and the KL from 5.4 to 1.24; 1e-4 is at 0.17 / 1.0 by step 75 and ends at 0.11 / 0.29.
+  1e-5 would also learn, about four times slower; ACT's 1e-5 is for its pretrained 80 M-parameter model
+  (backbone too at 1e-5), this one is over 100× smaller and trains its backbone from scratch. 6000 steps at
+  batch 32 are 192k samples, more than ACT's ~10k steps at batch 8 (80k).
 
 553,901 parameters. Not the point-cloud recipe's:
 ``prop_exclude=("odom/base_velocity",)`` — ``ACTConfig`` has no such field yet, so ACT reads the measured
@@ -34,7 +38,7 @@ EPYC 2 vCPU AVX2 shared with other jobs, load 5–7), beside the point-cloud rec
 =================================================== ========== ==============
 chunk, decoder / encoder layers, ResNet widths       parameters  ms / step
 =================================================== ========== ==============
-100, 7 / 4, (16, 32, 64, 128): ACT's shape at 64     1,874,709   3316
+100, 7 / 4, (16, 32, 64, 128): ACT's, hidden 64      1,874,709   3316
 the same, dropout 0                                  1,874,709   2188
 20, 7 / 4, (16, 32, 64, 128)                         1,869,589    707
 20, 1 / 4, (16, 32, 64, 128)                         1,357,621    486
@@ -42,7 +46,8 @@ the same, dropout 0                                  1,874,709   2188
 20, 1 / 2, (8, 16, 32, 64): this recipe                553,901    260 (min 218)
 =================================================== ========== ==============
 
-So even reduced, ACT's step is ≈ 1.9 × the point-cloud recipe's: 6000 steps take ≈ 21 min on a quiet
+On the real loader (the 16-demonstration file above, load ≈ 3) the 300 steps of each lr took 51–62 s,
+compile included. So even reduced, ACT's step is ≈ 1.9 × the point-cloud recipe's: 6000 steps take ≈ 21 min on a quiet
 machine (estimate), more than the ~15 min of the other runs; the paper trains every policy for equal
 steps, so the steps are kept. (Dropout alone is a third of ACT's full-size step: its masks are drawn as
 uniform floats, ``layers.dropout_keeps``.)
