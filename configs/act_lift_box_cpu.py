@@ -63,14 +63,18 @@ docs/visuomotor.md with the 4-way comparison (issue 18); closed-loop evaluation 
 image families.
 """
 
-from brs_jax.data import DataConfig
-from brs_jax.experiment import ExperimentConfig, TrainConfig
+import dataclasses
+from pathlib import Path
+
+from brs_jax import config as config_lib
+from brs_jax.experiment import ExperimentConfig
 from brs_jax.models.act import ACTConfig
 from brs_jax.models.resnet import ResNetConfig
 
 WIDTH = 8  # ResNet-18's base width (torchvision's: 64)
 HIDDEN = 64  # ACT's: 512
-NUM_STEPS = 6000
+
+_RECIPE = config_lib.import_config_module(Path(__file__).with_name("lift_box_pointcloud_cpu.py"))
 
 
 def get_config() -> ExperimentConfig:
@@ -91,20 +95,18 @@ def get_config() -> ExperimentConfig:
         dropout=0.1,
         kl_weight=10.0,
     )
-    data = DataConfig(num_points=512, val_fraction=0.05, cameras=model.cameras)
-    train = TrainConfig(
-        num_steps=NUM_STEPS,
-        batch_size=32,
+    recipe = _RECIPE.get_config()
+    data = dataclasses.replace(recipe.data, cameras=model.cameras)  # its demonstrations and split
+    # The point-cloud recipe's training length, batch and schedule (read from that file so the runs of the
+    # comparison never drift apart), with ACT's optimiser where the docstring says, and validation.
+    train = dataclasses.replace(
+        recipe.train,
         lr=1e-4,
         lr_min=1e-6,
-        warmup_steps=100,
-        cosine_steps=NUM_STEPS,
         weight_decay=1e-4,
         grad_clip=0.0,
         ema=False,
-        log_every=100,
         val_every=2000,
         val_batches=8,
-        checkpoint_every=1000,
     )
     return ExperimentConfig(model=model, data=data, train=train)

@@ -49,15 +49,19 @@ end). Result: to come, in docs/visuomotor.md with the 4-way comparison (issue 18
 needs the policy bridge for image families.
 """
 
+import dataclasses
+from pathlib import Path
+
+from brs_jax import config as config_lib
 from brs_jax import layout
-from brs_jax.data import DataConfig
-from brs_jax.experiment import ExperimentConfig, TrainConfig
+from brs_jax.experiment import ExperimentConfig
 from brs_jax.models.resnet import ResNetConfig
 from brs_jax.models.rgb_dp import RGBDPConfig
 
 WIDTH = 8  # ResNet-18's base width (torchvision's: 64); the measured choice of the docstring
-NUM_STEPS = 6000
 CAMERAS = layout.CAMERAS
+
+_RECIPE = config_lib.import_config_module(Path(__file__).with_name("lift_box_pointcloud_cpu.py"))
 
 
 def get_config() -> ExperimentConfig:
@@ -73,19 +77,9 @@ def get_config() -> ExperimentConfig:
         diffusion_step_embed_dim=32,
         unet_down_dims=(64,),
     )
-    data = DataConfig(num_points=512, val_fraction=0.05, cameras=model.cameras)
-    train = TrainConfig(
-        num_steps=NUM_STEPS,
-        batch_size=32,
-        lr=1e-3,
-        lr_min=1e-5,
-        warmup_steps=100,
-        cosine_steps=NUM_STEPS,
-        ema=True,
-        ema_decay=0.995,
-        log_every=100,
-        val_every=2000,
-        val_batches=8,
-        checkpoint_every=1000,
-    )
+    recipe = _RECIPE.get_config()
+    data = dataclasses.replace(recipe.data, cameras=model.cameras)  # its demonstrations and split
+    # The point-cloud recipe's training (6000 steps, batch 32, schedule, EMA), read from that file so the
+    # runs of the comparison never drift apart; plus validation.
+    train = dataclasses.replace(recipe.train, val_every=2000, val_batches=8)
     return ExperimentConfig(model=model, data=data, train=train)
