@@ -87,6 +87,21 @@ PROP_DIMS: types.MappingProxyType[str, int] = types.MappingProxyType(
 PROP_DIM = sum(PROP_DIMS.values())  # 21
 PROP_SLICES: types.MappingProxyType[str, slice] = types.MappingProxyType(_slices(PROP_KEYS, PROP_DIMS))
 
+
+def prop_keep(exclude: tuple[str, ...], where: str) -> np.ndarray:
+    """(PROP_DIM,) float32: 0 on the proprioception parts named in ``exclude``, 1 elsewhere. A model
+    multiplies its normalised prop by it, so training, evaluation, the server and the robot drop those parts
+    alike (e.g. the measured base velocity, which a policy otherwise copies as its next command). ``where``
+    names the config field in the error."""
+    unknown = [k for k in exclude if k not in PROP_SLICES]
+    if unknown:
+        raise ValueError(f"{where}: unknown {unknown}; expected names from {PROP_KEYS}")
+    keep = np.ones(PROP_DIM, np.float32)
+    for k in exclude:
+        keep[PROP_SLICES[k]] = 0.0
+    return keep
+
+
 # Raw (un-normalised) observation keys that a robot, the simulator or a recording provides per step.
 # Grippers are strokes in mm (0 closed … 100 open); point clouds are in the base-COM frame (hardware d).
 POINTCLOUD_XYZ = "pointcloud/xyz"  # (N, 3) float32, metres

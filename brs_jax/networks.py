@@ -126,11 +126,7 @@ class ModelConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected one of {allowed}")
-        unknown = [k for k in self.prop_exclude if k not in layout.PROP_SLICES]
-        if unknown:
-            raise ValueError(
-                f"ModelConfig.prop_exclude: unknown {unknown}; expected names from {layout.PROP_KEYS}"
-            )
+        layout.prop_keep(self.prop_exclude, "ModelConfig.prop_exclude")
         if self.embed_dim % self.n_head:
             raise ValueError(
                 f"ModelConfig.embed_dim={self.embed_dim} is not divisible by n_head={self.n_head}"
@@ -474,10 +470,7 @@ def tokenize(cfg: ModelConfig, params: Params, obs: dict[str, jax.Array]) -> jax
     """
     prop = jnp.asarray(obs["prop"], jnp.float32)
     if cfg.prop_exclude:
-        keep = np.ones(cfg.prop_dim, np.float32)
-        for k in cfg.prop_exclude:
-            keep[layout.PROP_SLICES[k]] = 0.0
-        prop = prop * keep
+        prop = prop * layout.prop_keep(cfg.prop_exclude, "ModelConfig.prop_exclude")
     prop = mlp_apply(params["prop_mlp"], prop, output_activation=True)
     if cfg.obs_modality == "pointcloud":
         xyz = jnp.asarray(obs["xyz"], jnp.float32)

@@ -82,6 +82,8 @@ def get_config() -> ExperimentConfig:
         cameras=("head",),
         image_size=(40, 64),  # the head camera's ray grid (fake_obs only)
         obs_window=1,
+        # The point-cloud recipe's exclusion (the measured base velocity), so all families read the same.
+        prop_exclude=_RECIPE.get_config().model.prop_exclude,
         chunk_size=20,
         resnet=ResNetConfig(
             widths=(WIDTH, 2 * WIDTH, 4 * WIDTH, 8 * WIDTH), blocks=(2, 2, 2, 2), group_size=8, out_dim=None

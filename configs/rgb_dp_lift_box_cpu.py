@@ -76,6 +76,8 @@ def get_config() -> ExperimentConfig:
         cond_dim=64,
         diffusion_step_embed_dim=32,
         unet_down_dims=(64,),
+        # The point-cloud recipe's exclusion (the measured base velocity), so all families read the same.
+        prop_exclude=_RECIPE.get_config().model.prop_exclude,
     )
     recipe = _RECIPE.get_config()
     data = dataclasses.replace(recipe.data, cameras=model.cameras)  # its demonstrations and split

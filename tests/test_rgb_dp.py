@@ -134,3 +134,19 @@ def test_policy_head_dispatch():
         heads.policy_head(resnet.ResNetConfig())
     with pytest.raises(ValueError, match="unet_n_groups=5 does not divide"):
         dataclasses.replace(CFG, unet_n_groups=5)
+
+
+@pytest.mark.parametrize("base", [SMALL_RGB_DP, SMALL_ACT], ids=["rgb_dp", "act"])
+def test_image_families_do_not_read_excluded_proprio_parts(base):
+    # The baselines take the point-cloud recipe's prop_exclude, so every family of the comparison reads the
+    # same proprioception; the switch adds no parameters.
+    cfg = dataclasses.replace(base, prop_exclude=("odom/base_velocity",))
+    head = heads.policy_head(cfg)
+    params = head.init(base, jax.random.key(0))
+    obs = head.fake_obs(cfg, 2, jax.random.key(1))
+    moved = dict(obs, prop=obs["prop"].at[..., layout.PROP_SLICES["odom/base_velocity"]].add(0.5))
+    key = jax.random.key(2)
+    np.testing.assert_array_equal(head.act(cfg, params, obs, key), head.act(cfg, params, moved, key))
+    assert not np.allclose(head.act(base, params, obs, key), head.act(base, params, moved, key))
+    with pytest.raises(ValueError, match="prop_exclude"):
+        dataclasses.replace(base, prop_exclude=("odom/velocity",))

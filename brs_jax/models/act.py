@@ -58,6 +58,8 @@ class ACTConfig:
     obs_window: int = 1  # ACT reads the current observation; a longer window's newest step is used
     chunk_size: int = 100  # k, ACT's num_queries
     prop_dim: int = layout.PROP_DIM
+    # Proprio parts not read (layout.prop_keep), as ModelConfig.prop_exclude.
+    prop_exclude: tuple[str, ...] = ()
     resnet: ResNetConfig = dataclasses.field(default_factory=lambda: ResNetConfig(out_dim=None))
     hidden_dim: int = 512
     n_heads: int = 8
@@ -89,6 +91,7 @@ class ACTConfig:
                 raise ValueError(f"ACTConfig.{name}={getattr(self, name)}: expected ≥ 1")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"ACTConfig.dropout={self.dropout}: expected 0 ≤ p < 1")
+        layout.prop_keep(self.prop_exclude, "ACTConfig.prop_exclude")
 
     @property
     def action_horizon(self) -> int:
@@ -333,6 +336,8 @@ def predict(
     backbone's :func:`image_features` (then ``obs_step`` needs only ``prop``).
     """
     prop = jnp.asarray(obs_step["prop"], jnp.float32)
+    if cfg.prop_exclude:
+        prop = prop * layout.prop_keep(cfg.prop_exclude, "ACTConfig.prop_exclude")
     b, e = prop.shape[0], cfg.hidden_dim
     if features is None:
         features = image_features(cfg, params, obs_step)

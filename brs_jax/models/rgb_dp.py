@@ -50,6 +50,8 @@ class RGBDPConfig:
     obs_window: int = layout.OBS_WINDOW  # T_o
     action_horizon: int = layout.ACTION_HORIZON  # T_a
     prop_dim: int = layout.PROP_DIM
+    # Proprio parts not read (layout.prop_keep), as ModelConfig.prop_exclude.
+    prop_exclude: tuple[str, ...] = ()
     # ResNet-18, GroupNorm, the paper's 512-d output layer
     resnet: ResNetConfig = dataclasses.field(default_factory=ResNetConfig)
     prop_hidden_dim: int = 256
@@ -69,6 +71,7 @@ class RGBDPConfig:
             raise ValueError(f"RGBDPConfig.cameras={self.cameras}: expected distinct camera names")
         if self.resnet.out_dim is None:
             raise ValueError("RGBDPConfig.resnet.out_dim is None: RGB-DP needs the ResNet's output layer")
+        layout.prop_keep(self.prop_exclude, "RGBDPConfig.prop_exclude")
         if min(self.image_size) < 1 or self.obs_window < 1:
             raise ValueError(f"RGBDPConfig: image_size={self.image_size}, obs_window={self.obs_window}")
         _ = self.diffusion  # ModelConfig validates the UNet and scheduler fields
@@ -132,6 +135,8 @@ def encode(cfg: RGBDPConfig, params: Params, obs: dict[str, Any]) -> jax.Array:
     b, t = prop.shape[:2]
     if t != cfg.obs_window:
         raise ValueError(f"obs['prop'] has {t} steps; RGBDPConfig.obs_window={cfg.obs_window}")
+    if cfg.prop_exclude:
+        prop = prop * layout.prop_keep(cfg.prop_exclude, "RGBDPConfig.prop_exclude")
     feats = [layers.mlp_apply(params["prop_mlp"], prop, output_activation=True)]
     for cam in cfg.cameras:
         feats.append(resnet.apply(cfg.resnet, params["encoders"][cam], _images(cfg, obs, cam)))
