@@ -62,3 +62,23 @@ def test_collected_file_records_the_noise(env, runner, tmp_path):
     assert res.episodes == 2
     with h5py.File(path, "r") as f:
         assert f.attrs["brs_jax_action_noise"] == pytest.approx(0.2)
+
+
+def test_collection_stops_once_the_attempts_left_cannot_succeed(env, monkeypatch, tmp_path):
+    # An expert that always fails (as under too much noise): 4 episodes wanted, at most 6 attempts in
+    # batches of 2 — after 2 batches the 2 attempts left cannot give 4 episodes, so the third never runs.
+    calls = []
+
+    class FailingRunner:
+        def run(self, seeds, **kwargs):
+            calls.append(list(seeds))
+            return None, []
+
+    monkeypatch.setattr(collect, "select_episodes", lambda ro, keep, n: ([], [], 0))
+    with pytest.raises(RuntimeError, match=r"0 of 4 episodes succeeded in 4 attempts.*lower --action-noise"):
+        collect.collect(
+            env, 4, tmp_path / "x.h5", batch_size=2, max_attempts=6, progress=False,
+            runner=FailingRunner(), action_noise=0.3,
+        )  # fmt: skip
+    assert calls == [[0, 1], [2, 3]]
+    assert not (tmp_path / "x.h5").exists()

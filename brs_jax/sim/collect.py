@@ -294,7 +294,9 @@ def collect(
     bar = _progress_bar(num_episodes, env.name, progress)
     t0 = time.perf_counter()
     next_seed = seed
-    while len(kept) < num_episodes and attempted < max_attempts:
+    # Stop as soon as the attempts left cannot make up the episodes still missing (a failing expert, e.g.
+    # under too much --action-noise, would otherwise run through every attempt first).
+    while len(kept) < num_episodes and len(kept) + max_attempts - attempted >= num_episodes:
         seeds = np.arange(next_seed, next_seed + batch_size)
         next_seed += batch_size
         ro, _ = runner.run(seeds, on_step=bar.add_steps, action_noise=action_noise)
@@ -307,8 +309,10 @@ def collect(
     bar.close()
     if len(kept) < num_episodes:
         raise RuntimeError(
-            f"{env.name}: only {len(kept)} of {num_episodes} episodes succeeded in {attempted} attempts "
-            f"(success rate {successes / max(attempted, 1):.0%}); pass --keep-failures to keep failed ones"
+            f"{env.name}: {len(kept)} of {num_episodes} episodes succeeded in {attempted} attempts (success "
+            f"rate {successes / max(attempted, 1):.0%}), and the {max_attempts - attempted} attempts left of "
+            f"--max-attempts {max_attempts} cannot make up the rest; pass --keep-failures to keep failed ones"
+            + (f", or lower --action-noise ({action_noise})" if action_noise > 0 else "")
         )
     write_demos(env, out, kept, demo_attrs, successes / max(attempted, 1), action_noise)
     steps = sum(len(next(iter(ep.values()))) for ep in kept)
