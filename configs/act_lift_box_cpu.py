@@ -26,9 +26,8 @@ given:
   (backbone too at 1e-5), this one is over 100× smaller and trains its backbone from scratch. 6000 steps at
   batch 32 are 192k samples, more than ACT's ~10k steps at batch 8 (80k).
 
-553,901 parameters. Not the point-cloud recipe's:
-``prop_exclude=("odom/base_velocity",)`` — ``ACTConfig`` has no such field yet, so ACT reads the measured
-base velocity (docs/visuomotor.md "What did not work"). Validation every 2000 steps on 8 batches of the 5 %
+553,901 parameters. The point-cloud recipe's ``prop_exclude`` (the measured base velocity: docs/visuomotor.md
+"What did not work"), so every family reads the same proprioception. Validation every 2000 steps on 8 batches of the 5 %
 held-out demonstrations: ``val/act_loss``, ``val/kl`` and ``val/l1`` of the zero-latent chunk.
 
 Train step on fake batches at the head camera's size (median of 10 steps after the compile, 2026-12-17, AMD
@@ -58,9 +57,8 @@ Command (a file from ``python -m brs_jax.sim.collect --task lift_box --episodes 
     python -m brs_jax.train --config configs/act_lift_box_cpu.py --workdir runs/act_lb \\
         data.paths='("data/lb_rgb.h5",)'
 
-Runtime: ≈ 21 min of training (estimated from the step time; not yet run end to end). Result: to come, in
-docs/visuomotor.md with the 4-way comparison (issue 18); closed-loop evaluation needs the policy bridge for
-image families.
+Runtime: ≈ 21 min of training (estimated from the step time; not yet run end to end). Result: docs/visuomotor.md
+"The paper's comparison" (issue 18).
 """
 
 import dataclasses

@@ -14,9 +14,8 @@ the 2-core CPU, chosen by measurement (below):
 * all three cameras at the simulator's ray-grid sizes (head 40 × 64, wrists 16 × 24; the smallest still
   leaves a 1 × 1 map after the 32× down-sampling).
 
-Not the point-cloud recipe's: ``prop_exclude=("odom/base_velocity",)`` — ``RGBDPConfig`` has no such field
-yet, so RGB-DP reads the measured base velocity, which made WB-VIMA copy its last command
-(docs/visuomotor.md "What did not work"); a difference to close before the comparison is read.
+The point-cloud recipe's ``prop_exclude`` (the measured base velocity, which made WB-VIMA copy its last
+command: docs/visuomotor.md "What did not work"), so every family of the comparison reads the same.
 
 1,343,565 parameters. Training as the point-cloud recipe: 6000 steps at batch 32, AdamW lr 1e-3 (warm-up 100,
 cosine to 1e-5), EMA 0.995; validation every 2000 steps on 8 batches of the 5 % held-out demonstrations
@@ -45,8 +44,7 @@ Command (a file from ``python -m brs_jax.sim.collect --task lift_box --episodes 
         data.paths='("data/lb_rgb.h5",)'
 
 Runtime: ≈ 14 min of training on a quiet machine (estimated from the step time above; not yet run end to
-end). Result: to come, in docs/visuomotor.md with the 4-way comparison (issue 18); closed-loop evaluation
-needs the policy bridge for image families.
+end). Result: docs/visuomotor.md "The paper's comparison" (issue 18).
 """
 
 import dataclasses

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -133,6 +133,10 @@ class BoxExpertConfig:
 
     # --- where the box and the hands go
     pick_distance: float = 0.55  # m, box centre ahead of base_link when grasping
+    # How the base faces the box when grasping: "box_axis" = along the box's own x axis (square to its side
+    # faces), "line_of_sight" = along the line from the robot to the box, the box lying as it lies (the
+    # grippers then squeeze side faces turned by the box's yaw relative to that line; lift_box_expert).
+    pick_facing: Literal["box_axis", "line_of_sight"] = "box_axis"
     place_distance: float = 0.66  # m, box centre ahead of base_link when placing
     place_depth: float = 0.19  # m, box centre behind the bookcase's front edge once placed
     carry_centre: tuple[float, float] = (0.5, 0.95)  # m, box centre (x, z) while carrying
@@ -263,9 +267,14 @@ def _box_grip_points(b: _Box, state: State, centre_robot: jax.Array, outside: fl
 
 
 def _pick_pose(b: _Box, state: State) -> jax.Array:
-    """The base pose (x, y, yaw) to grasp from: ``pick_distance`` behind the box, facing it."""
+    """The base pose (x, y, yaw) to grasp from: ``pick_distance`` behind the box, facing it
+    (``BoxExpertConfig.pick_facing``)."""
     p, rot = b.env.box_pose(state.data)
-    yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+    if b.cfg.pick_facing == "line_of_sight":
+        q, _ = _base_pose(b, state)
+        yaw = jnp.arctan2(p[1] - q[1], p[0] - q[0])
+    else:
+        yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
     d = b.cfg.pick_distance
     return jnp.array([p[0] - d * jnp.cos(yaw), p[1] - d * jnp.sin(yaw), yaw])
 
@@ -535,3 +544,11 @@ def put_box_on_shelf_expert(env: box_task.PutBoxOnShelf, cfg: BoxExpertConfig = 
     """
     b = _Box.build(env, cfg)
     return Expert(functools.partial(_box_init, b), functools.partial(_box_act, b))
+
+
+def lift_box_expert(env: box_task.PutBoxOnShelf) -> Expert:
+    """The box expert approaching along the line of sight (``pick_facing="line_of_sight"``). Facing the
+    box's own axis needs its yaw, which the policy's 512-point cloud does not show: a PointNet trained on
+    the clouds to predict that expert's turn rate reached R² 0.1 (docs/visuomotor.md "Run 5"), while where
+    the box lies it sees well."""
+    return put_box_on_shelf_expert(env, BoxExpertConfig(pick_facing="line_of_sight"))

@@ -33,10 +33,9 @@ TASKS: types.MappingProxyType[str, TaskEntry] = types.MappingProxyType(
         "wipe_table": TaskEntry(
             "brs_jax.sim.tasks.wipe_table:WipeTable", "brs_jax.sim.experts:wipe_table_expert"
         ),
-        # lift_box runs the box expert's first five phases; the episode ends once the box is up.
-        "lift_box": TaskEntry(
-            "brs_jax.sim.tasks.lift_box:LiftBox", "brs_jax.sim.experts:put_box_on_shelf_expert"
-        ),
+        # lift_box runs the box expert's first five phases, approaching along the line of sight; the episode
+        # ends once the box is up.
+        "lift_box": TaskEntry("brs_jax.sim.tasks.lift_box:LiftBox", "brs_jax.sim.experts:lift_box_expert"),
         "put_box_on_shelf": TaskEntry(
             "brs_jax.sim.tasks.put_box_on_shelf:PutBoxOnShelf", "brs_jax.sim.experts:put_box_on_shelf_expert"
         ),
