@@ -26,30 +26,45 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from brs_jax import networks
+from brs_jax import layout, networks
 from brs_jax.data import read_attrs
 from brs_jax.data.h5io import demo_names
 from brs_jax.data.taskspec import resolve_task_spec
 from brs_jax.pointnet import pointnet_apply
 
 
-def load_clouds(path: str, episodes: int, steps: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_clouds(
+    path: str, episodes: int, steps: Sequence[int] | None, targets: str = "base"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normalised clouds (n, N, 3) xyz in [-1, 1] and rgb in [0, 1] (pads zero) at ``steps`` of the first
-    ``episodes`` demos, and the base commands (n, 3) scaled to [-1, 1] by the task's limits."""
+    ``episodes`` demos (``None``: every third step of each), and the targets: ``base`` the base commands
+    (n, 3) scaled to [-1, 1] by the task's limits, ``all`` every action (n, 21) scaled to [-1, 1] by the
+    data's min/max (base first)."""
     spec = resolve_task_spec([path], "")
     lo = np.array([spec.pcd_x_range[0], spec.pcd_y_range[0], spec.pcd_z_range[0]], np.float32)
     hi = np.array([spec.pcd_x_range[1], spec.pcd_y_range[1], spec.pcd_z_range[1]], np.float32)
     limit = np.asarray(spec.mobile_base_vel_action_max, np.float32)
     xs, cs, ys = [], [], []
     with h5py.File(path, "r") as f:
-        for name in demo_names(f)[:episodes]:
+        names = demo_names(f)[:episodes]
+        if targets == "all":
+            parts = {k: np.concatenate([f[n][f"action/{k}"][:].reshape(-1, layout.ACTION_DIMS[k]) for n in names])
+                     for k in layout.ACTION_KEYS}  # fmt: skip
+            low = np.concatenate([parts[k].min(0) for k in layout.ACTION_KEYS])
+            span = np.maximum(np.concatenate([parts[k].max(0) for k in layout.ACTION_KEYS]) - low, 1e-6)
+        for name in names:
             g = f[name]
-            t = [s for s in steps if s < g["action/mobile_base"].shape[0]]
+            length = g["action/mobile_base"].shape[0]
+            t = list(range(0, length, 3)) if steps is None else [s for s in steps if s < length]
             mask = g["obs/point_cloud/fused/padding_mask"][t][..., None]
             xyz = (g["obs/point_cloud/fused/xyz"][t] - lo) / (hi - lo) * 2 - 1
             xs.append(np.where(mask, xyz, 0.0))
             cs.append(np.where(mask, g["obs/point_cloud/fused/rgb"][t] / 255.0, 0.0))
-            ys.append(g["action/mobile_base"][t] / limit)
+            if targets == "all":
+                a = np.concatenate([g[f"action/{k}"][t].reshape(len(t), -1) for k in layout.ACTION_KEYS], 1)
+                ys.append((a - low) / span * 2 - 1)
+            else:
+                ys.append(g["action/mobile_base"][t] / limit)
     return tuple(np.concatenate(v).astype(np.float32) for v in (xs, cs, ys))  # type: ignore[return-value]
 
 
@@ -99,7 +114,10 @@ def probe(
             )
             held = y[n_train:]
             r2 = 1 - ((pred - held) ** 2).mean(0) / held.var(0)
-            out.append({"step": i, **{k: round(float(v), 3) for k, v in zip(("vx", "vy", "wz"), r2)}})
+            row = {"step": i, **{k: round(float(v), 3) for k, v in zip(("vx", "vy", "wz"), r2)}}
+            if len(r2) > 3:
+                row["arms_mean"] = round(float(r2[layout.ACTION_SLICES["left_arm"].start :].mean()), 3)
+            out.append(row)
     return out
 
 
@@ -113,6 +131,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=64, help="PointNet hidden width (the recipe's: 64)")
     p.add_argument("--depth", type=int, default=2, help="PointNet hidden layers (the recipe's: 2)")
     p.add_argument("--train-steps", type=int, default=2000, help="AdamW steps at batch 64")
+    p.add_argument(
+        "--targets", choices=("base", "all"), default="base",
+        help="base: the base command on steps --steps-of-episode; all: every action dimension on every third "
+        "step (what the policy's PointNet must serve)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     attrs = read_attrs(args.data)
     if "brs_jax_sim_task" not in attrs:
@@ -120,10 +143,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     start, stop, stride = (int(v) for v in args.steps_of_episode.split(":"))
     t0 = time.perf_counter()
-    xyz, rgb, y = load_clouds(args.data, args.episodes, range(start, stop, stride))
+    steps = range(start, stop, stride) if args.targets == "base" else None
+    xyz, rgb, y = load_clouds(args.data, args.episodes, steps, args.targets)
     curve = probe(xyz, rgb, y, width=args.width, depth=args.depth, steps=args.train_steps)
     print(json.dumps({
-        "data": args.data, "task": attrs["brs_jax_sim_task"], "rows": len(y), "width": args.width,
+        "data": args.data, "task": attrs["brs_jax_sim_task"], "targets": args.targets, "rows": len(y), "width": args.width,
         "depth": args.depth, "held_out_r2": curve, "seconds": round(time.perf_counter() - t0, 1),
         "load_avg_1min": os.getloadavg()[0],
     }))  # fmt: skip

@@ -82,7 +82,9 @@ def test_the_data_windows_are_the_models(images):
         model_windows(bad)
 
 
-@pytest.mark.parametrize("family", ["rgb_dp", "act"])
+# ACT only: resuming is the trainer's, the same for every family (WB-VIMA's: test_train_run.py), and RGB-DP's
+# validation shares WB-VIMA's diffusion path; its validation metrics are checked by the recipe test below.
+@pytest.mark.parametrize("family", ["act"])
 def test_family_validates_and_resumes_bitwise(family, images, tmp_path):
     """4 steps straight vs 2 steps then a resume to 4: the same params and the same validation metrics
     (val/<loss>, val/l1 and its parts) at steps 2 and 4."""
