@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from brs_jax import layout, networks
+from brs_jax import layout, networks, pointcloud_ops
 from brs_jax.data import read_attrs
 from brs_jax.data.h5io import demo_names
 from brs_jax.data.taskspec import resolve_task_spec
@@ -41,30 +41,27 @@ def load_clouds(
     (n, 3) scaled to [-1, 1] by the task's limits, ``all`` every action (n, 21) scaled to [-1, 1] by the
     data's min/max (base first)."""
     spec = resolve_task_spec([path], "")
-    lo = np.array([spec.pcd_x_range[0], spec.pcd_y_range[0], spec.pcd_z_range[0]], np.float32)
-    hi = np.array([spec.pcd_x_range[1], spec.pcd_y_range[1], spec.pcd_z_range[1]], np.float32)
     limit = np.asarray(spec.mobile_base_vel_action_max, np.float32)
-    xs, cs, ys = [], [], []
+    xs, cs, acts = [], [], []
     with h5py.File(path, "r") as f:
-        names = demo_names(f)[:episodes]
-        if targets == "all":
-            parts = {k: np.concatenate([f[n][f"action/{k}"][:].reshape(-1, layout.ACTION_DIMS[k]) for n in names])
-                     for k in layout.ACTION_KEYS}  # fmt: skip
-            low = np.concatenate([parts[k].min(0) for k in layout.ACTION_KEYS])
-            span = np.maximum(np.concatenate([parts[k].max(0) for k in layout.ACTION_KEYS]) - low, 1e-6)
-        for name in names:
+        for name in demo_names(f)[:episodes]:
             g = f[name]
             length = g["action/mobile_base"].shape[0]
             t = list(range(0, length, 3)) if steps is None else [s for s in steps if s < length]
-            mask = g["obs/point_cloud/fused/padding_mask"][t][..., None]
-            xyz = (g["obs/point_cloud/fused/xyz"][t] - lo) / (hi - lo) * 2 - 1
-            xs.append(np.where(mask, xyz, 0.0))
-            cs.append(np.where(mask, g["obs/point_cloud/fused/rgb"][t] / 255.0, 0.0))
-            if targets == "all":
-                a = np.concatenate([g[f"action/{k}"][t].reshape(len(t), -1) for k in layout.ACTION_KEYS], 1)
-                ys.append((a - low) / span * 2 - 1)
-            else:
-                ys.append(g["action/mobile_base"][t] / limit)
+            xyz, rgb = pointcloud_ops.normalize_pointcloud_np(
+                g["obs/point_cloud/fused/xyz"][t], g["obs/point_cloud/fused/rgb"][t],
+                g["obs/point_cloud/fused/padding_mask"][t], spec.pcd_xyz_min, spec.pcd_xyz_max,
+            )  # fmt: skip
+            xs.append(xyz)
+            cs.append(rgb)
+            keys = layout.ACTION_KEYS if targets == "all" else ("mobile_base",)
+            acts.append((np.concatenate([g[f"action/{k}"][:].reshape(length, -1) for k in keys], 1), t))
+    if targets == "all":  # scaled by the min/max over every step of the demos, not only the probed ones
+        every = np.concatenate([a for a, _ in acts])
+        low, span = every.min(0), np.maximum(every.max(0) - every.min(0), 1e-6)
+        ys = [(a[t] - low) / span * 2 - 1 for a, t in acts]
+    else:
+        ys = [a[t] / limit for a, t in acts]
     return tuple(np.concatenate(v).astype(np.float32) for v in (xs, cs, ys))  # type: ignore[return-value]
 
 
