@@ -184,7 +184,8 @@ def loss_with_noise(
 
     Per part: x_t = add_noise(gt, ε, t), ε̂ = UNet(x_t, t, concat[cond, upstream GT actions]) (teacher
     forcing, end-of-episode pads of 1.0 included, as the reference); per (b, t_o, t_a) the squared error
-    is summed over the 21 dims, and ``loss = T_a · Σ(err ⊙ mask) / Σ mask``. With ``concat_mlp`` only the
+    is summed over the 21 dims (weighted by ``cfg.loss_weights`` where given), and
+    ``loss = T_a · Σ(err ⊙ mask) / Σ mask``. With ``concat_mlp`` only the
     newest step has a condition, so only its chunk enters (the reference's ``loss_on_latest_obs_only``).
     """
     cond = encode(cfg, params, batch["obs"], key=dropout_key)  # (B, T_c, E)
@@ -197,6 +198,7 @@ def loss_with_noise(
     upstream: list[jax.Array] = []
     total = jnp.zeros((b, tc, ta), jnp.float32)
     metrics = {}
+    weights = cfg.action_loss_weights()
     for name, sl in _part_slices(cfg):
         x0 = actions[..., sl].reshape(n, ta, -1)
         eps = jnp.asarray(noise[name], jnp.float32).reshape(n, ta, -1)
@@ -204,7 +206,10 @@ def loss_with_noise(
         pred = unet_apply(
             cfg, params["heads"][name], add_noise(cfg, x0, eps, t), t, global_cond(cond, upstream)
         )
-        err = jnp.sum(jnp.square(pred - eps), axis=-1).reshape(b, tc, ta)
+        sq = jnp.square(pred - eps)
+        if cfg.loss_weights:  # the reference's sum otherwise, bit for bit
+            sq = sq * jnp.asarray(weights[sl])
+        err = jnp.sum(sq, axis=-1).reshape(b, tc, ta)
         metrics[f"mse_{name}"] = ta * jnp.sum(err * maskf) / denom
         total = total + err
         upstream.append(x0)

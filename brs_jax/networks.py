@@ -71,6 +71,10 @@ class ModelConfig:
     obs_window: int = layout.OBS_WINDOW  # T_o
     action_horizon: int = layout.ACTION_HORIZON  # T_a
     num_points: int = layout.NUM_POINTS  # the cloud size fed in (fake_obs, benchmarks); any N works
+    # Pad slots of a cloud with fewer real points than N: "zero" as the reference (pads join the max-pool),
+    # "repeat" copies of the frame's real points (pointcloud_ops.repeat_real_points), in training and at
+    # inference alike; the data follow (train.model_windows).
+    pcd_pads: Literal["zero", "repeat"] = "zero"
     prop_dim: int = layout.PROP_DIM
     # Proprio parts (layout.PROP_KEYS names) the model does not read: zeroed before the prop MLP, in training
     # and at inference alike. E.g. ("odom/base_velocity",): with the measured base velocity in its input, a
@@ -114,6 +118,10 @@ class ModelConfig:
     # diffusion
     num_train_timesteps: int = 100
     num_inference_steps: int = 16
+    # Weights of the ε-prediction loss per action key (layout.ACTION_KEYS), e.g. (("mobile_base", 10.0),);
+    # unnamed keys weigh 1, and () is the reference's unweighted sum. For a base command that carries
+    # information in few windows (docs/visuomotor.md "Run 7").
+    loss_weights: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         choices = {
@@ -122,11 +130,13 @@ class ModelConfig:
             "action_decoding": ("autoregressive", "flat"),
             "pointnet_backward": ("argmax", "autodiff"),
             "pointnet_dtype": ("float32", "bfloat16"),
+            "pcd_pads": ("zero", "repeat"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected one of {allowed}")
         layout.prop_keep(self.prop_exclude, "ModelConfig.prop_exclude")
+        self.action_loss_weights()  # validates the names and values
         if self.embed_dim % self.n_head:
             raise ValueError(
                 f"ModelConfig.embed_dim={self.embed_dim} is not divisible by n_head={self.n_head}"
@@ -172,6 +182,18 @@ class ModelConfig:
         if self.action_decoding == "flat":
             return (("flat", layout.ACTION_DIM),)
         return tuple((p, layout.DECODE_PART_DIMS[p]) for p in layout.DECODE_PARTS)
+
+    def action_loss_weights(self) -> np.ndarray:
+        """(21,) float32 weight of each action dimension in the loss (``loss_weights``, else 1)."""
+        w = np.ones(layout.ACTION_DIM, np.float32)
+        for item in self.loss_weights:
+            if len(item) != 2 or item[0] not in layout.ACTION_SLICES or not float(item[1]) >= 0:
+                raise ValueError(
+                    f"ModelConfig.loss_weights entry {item!r}: expected (action key, weight ≥ 0) with a key of "
+                    f"{layout.ACTION_KEYS}"
+                )
+            w[layout.ACTION_SLICES[item[0]]] = float(item[1])
+        return w
 
     @property
     def decoded_steps(self) -> int:

@@ -5,8 +5,14 @@ node and the inference server, apart from the encoder (``pointnet.py``) so that 
 Preprocessing follows the BRS pipeline (``wbvima_spec.md`` a.2-a.4, ``hardware_spec.md`` e): crop to an
 axis-aligned box (inclusive bounds), downsample to N points, normalise xyz by the task's spatial limits to
 [-1, 1] and rgb to [0, 1], and zero-pad in *normalised* space (a pad point sits at the box centre, black),
-as the reference does. Everything here except the ``_np`` host twin is jittable and works on any leading
+as the reference does. Everything here except the ``_np`` host twins is jittable and works on any leading
 batch shape.
+
+Pads: the reference's zero pads take part in the PointNet's max-pool (``wbvima_spec.md`` pitfall 5). On the
+robot a fused cloud is rarely short of N points; in the simulator a box seen from afar has ~25 of them and
+pads fill ~90 % of the slots, so most max-pooled channels are a pad's constant. ``pads="repeat"``
+(:func:`repeat_real_points`) fills each pad slot with one of the frame's real points instead, so the max-pool
+sees exactly the real points (``docs/visuomotor.md`` "Pads").
 """
 
 from __future__ import annotations
@@ -16,6 +22,9 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+PadMode = Literal["zero", "repeat"]
+PAD_MODES: tuple[str, ...] = ("zero", "repeat")
 
 
 def crop_mask(xyz: jax.Array, xyz_min: jax.Array, xyz_max: jax.Array) -> jax.Array:
@@ -95,6 +104,29 @@ def random_sample(key: jax.Array, mask: jax.Array, num_samples: int) -> tuple[ja
     return idx.astype(jnp.int32), valid
 
 
+def repeat_index_np(counts: np.ndarray, num_points: int) -> np.ndarray:
+    """(..., num_points) slot → source index for clouds whose ``counts`` real points come first: slot ``i``
+    takes real point ``i mod count`` (``i`` itself where a frame has no real point, so it stays a zero pad)."""
+    slots = np.arange(num_points)
+    c = np.asarray(counts)[..., None]
+    return np.where(c > 0, slots % np.maximum(c, 1), slots)
+
+
+def repeat_real_points(
+    xyz_n: jax.Array, rgb_n: jax.Array, valid: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Pad slots → copies of the frame's real points (slot ``i`` of the real-first order takes real point
+    ``i mod count``), so a max over the slots is a max over the real points. A frame without real points
+    stays all zero pads. Returns the filled xyz_n, rgb_n and ``valid`` unchanged."""
+    order = jnp.argsort(~valid, axis=-1, stable=True)  # real points first, in their order
+    count = jnp.sum(valid, axis=-1, keepdims=True)
+    slots = jax.lax.broadcasted_iota(jnp.int32, valid.shape, valid.ndim - 1)
+    src = jnp.take_along_axis(order, jnp.where(count > 0, slots % jnp.maximum(count, 1), slots), axis=-1)
+    xyz_f = jnp.take_along_axis(xyz_n, src[..., None], axis=-2)
+    rgb_f = jnp.take_along_axis(rgb_n, src[..., None], axis=-2)
+    return xyz_f, rgb_f, valid
+
+
 def preprocess_pointcloud(
     xyz: jax.Array,
     rgb: jax.Array,
@@ -106,16 +138,21 @@ def preprocess_pointcloud(
     method: Literal["fps", "random"] = "fps",
     key: jax.Array | None = None,
     crop: bool = True,
+    pads: PadMode = "zero",
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Raw cloud → the model's input: crop, downsample to ``num_points``, normalise, zero-pad.
+    """Raw cloud → the model's input: crop, downsample to ``num_points``, normalise, pad (``pads``: zeros as
+    the reference, or repeated real points, :func:`repeat_real_points`).
 
     Args:
       xyz: (..., M, 3) metres in the base(-COM) frame; rgb: (..., M, 3) uint8 (or float in [0, 255]);
       mask: (..., M) bool of real points or None.
     Returns:
       xyz_n (..., N, 3) in [-1, 1] for cropped points, rgb_n (..., N, 3) in [0, 1], valid (..., N) bool.
-      Slots beyond the number of kept points are 0 in both (the reference's padding).
+      Slots beyond the number of kept points are 0 in both (the reference's padding) or, with
+      ``pads="repeat"``, copies of real points; ``valid`` marks the real slots either way.
     """
+    if pads not in PAD_MODES:
+        raise ValueError(f"unknown pad mode {pads!r}; use one of {PAD_MODES}")
     m = xyz.shape[-2]
     if mask is None:
         mask = jnp.ones(xyz.shape[:-1], bool)
@@ -129,7 +166,8 @@ def preprocess_pointcloud(
         # not matter to the max-pooled PointNet, so dropped points simply become pads in place.
         v = keep[..., None]
         xyz_n = jnp.where(v, normalize_xyz(xyz, xyz_min, xyz_max), 0.0)
-        return xyz_n, jnp.where(v, normalize_rgb(rgb), 0.0), keep
+        out = xyz_n, jnp.where(v, normalize_rgb(rgb), 0.0), keep
+        return repeat_real_points(*out) if pads == "repeat" else out
     if method == "fps":
         idx, valid = farthest_point_sample(xyz, num_points, keep)
     elif method == "random":
@@ -143,7 +181,7 @@ def preprocess_pointcloud(
     v = valid[..., None]
     xyz_n = jnp.where(v, normalize_xyz(sel_xyz, xyz_min, xyz_max), 0.0)
     rgb_n = jnp.where(v, normalize_rgb(sel_rgb), 0.0)
-    return xyz_n, rgb_n, valid
+    return repeat_real_points(xyz_n, rgb_n, valid) if pads == "repeat" else (xyz_n, rgb_n, valid)
 
 
 def normalize_pointcloud_np(

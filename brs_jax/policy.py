@@ -252,7 +252,9 @@ class PolicyCore(_CoreBase):
         xyz = jnp.asarray(raw[layout.POINTCLOUD_XYZ], jnp.float32)
         rgb = jnp.asarray(raw[layout.POINTCLOUD_RGB])
         mask = raw.get(layout.POINTCLOUD_MASK)
-        kwargs = {"xyz_min": ns.pcd_xyz_min, "xyz_max": ns.pcd_xyz_max, "num_points": cfg.num_points}
+        kwargs = {
+            "xyz_min": ns.pcd_xyz_min, "xyz_max": ns.pcd_xyz_max, "num_points": cfg.num_points, "pads": cfg.pcd_pads
+        }  # fmt: skip
         if self.downsample == "random" and xyz.shape[-2] > cfg.num_points:
             if mask is None:
                 mask = jnp.ones(xyz.shape[:-1], bool)

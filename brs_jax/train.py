@@ -448,12 +448,13 @@ def _check_family(cfg: ExperimentConfig) -> None:
 def model_windows(cfg: ExperimentConfig) -> ExperimentConfig:
     """``cfg`` with the data windows its model reads: ``data.obs_window`` and ``data.action_horizon`` set to
     the model's ``obs_window`` and ``action_horizon`` (ACT's is its ``chunk_size``), so one window code
-    path (``data.windows``) serves every family. The model decides: a data value that is neither the
-    model's nor ``DataConfig``'s default contradicts it and is refused."""
+    path (``data.windows``) serves every family, and ``data.pcd_pads`` to the point-cloud model's
+    ``pcd_pads``. The model decides: a data value that is neither the model's nor ``DataConfig``'s default
+    contradicts it and is refused."""
     defaults = DataConfig()
     changes = {}
-    for name in ("obs_window", "action_horizon"):
-        want, got = getattr(cfg.model, name), getattr(cfg.data, name)
+    for name in ("obs_window", "action_horizon", "pcd_pads"):
+        want, got = getattr(cfg.model, name, getattr(defaults, name)), getattr(cfg.data, name)
         if got == want:
             continue
         if got != getattr(defaults, name):

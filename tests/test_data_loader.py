@@ -165,6 +165,39 @@ def test_point_clouds_normalised_zero_padded_and_subsampled(dataset):
     assert _equal(loader.batch(1), loader.batch(1))
 
 
+def test_repeated_pads_match_the_policys_preprocessing(dataset):
+    """pcd_pads="repeat": each short frame's pad slots repeat its real points, slot for slot as
+    pointcloud_ops.preprocess_pointcloud(pads="repeat") gives the policy the same recorded frame."""
+    import jax.numpy as jnp
+
+    from brs_jax.pointcloud_ops import preprocess_pointcloud
+
+    _, path = dataset
+    refs = list_episodes(path)
+    spec = layout.REFERENCE_TASKS[synthetic.SYNTHETIC_TASK]
+    with TrainLoader(_cfg(dataset, val_fraction=0.0, pcd_pads="repeat"), 6) as loader:
+        b = loader.batch(3)
+        obs_steps, _, _ = loader_steps(loader, 3)
+        short = 0
+        for row in range(6):
+            for k in range(2):
+                g = int(obs_steps[row, k])
+                e = int(np.searchsorted(loader.episode_offsets, g, side="right") - 1)
+                raw = read_episode(refs[e])
+                t = g - loader.episode_offsets[e]
+                xyz_n, rgb_n, valid = preprocess_pointcloud(
+                    jnp.asarray(raw[keys.PCD_XYZ][t]), jnp.asarray(raw[keys.PCD_RGB][t]),
+                    jnp.asarray(raw[keys.PCD_MASK][t]), xyz_min=spec.pcd_xyz_min, xyz_max=spec.pcd_xyz_max,
+                    num_points=16, pads="repeat",
+                )  # fmt: skip
+                short += int(not np.asarray(valid).all())
+                np.testing.assert_allclose(b["obs"]["xyz"][row, k].astype(np.float64), xyz_n, atol=1e-3)
+                np.testing.assert_allclose(b["obs"]["rgb"][row, k].astype(np.float64), rgb_n, atol=1e-3)
+        assert short > 0  # the case under test occurred
+    with pytest.raises(ValueError, match=r"DataConfig.pcd_pads='edge'"):
+        TrainLoader(_cfg(dataset, pcd_pads="edge"), 6)
+
+
 def loader_steps(loader, step):
     from brs_jax.data.windows import window_steps
 

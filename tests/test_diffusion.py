@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from brs_jax import diffusion, layout, networks
 from brs_jax.networks import ModelConfig
@@ -118,6 +119,29 @@ def test_loss_masks_padding_but_teacher_forces_through_it():
     acts[..., layout.DECODE_PART_SLICES["mobile_base"]][pad] = -0.5
     changed = f(dict(batch, actions=jnp.asarray(acts)))[1]
     assert abs(float(changed["mse_torso"]) - float(metrics["mse_torso"])) > 1e-4
+
+
+def test_loss_weights_scale_each_action_keys_share():
+    """loss_weights multiply the named action dims' squared errors, for the AR heads and the flat head."""
+    params = fx.init(SMALL, jax.random.PRNGKey(0))
+    batch = networks.fake_batch(SMALL, 2, jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    _, ref = fx.loss(SMALL, params, batch, key, train=False)
+    weighted = dataclasses.replace(SMALL, loss_weights=(("mobile_base", 3.0), ("left_arm", 0.0)))
+    _, got = fx.loss(weighted, params, batch, key, train=False)
+    np.testing.assert_allclose(float(got["mse_mobile_base"]), 3 * float(ref["mse_mobile_base"]), rtol=1e-5)
+    assert float(got["mse_torso"]) == float(ref["mse_torso"])
+    assert 0 < float(got["mse_arms"]) < float(ref["mse_arms"])  # the left arm's share is gone
+    flat = VARIANTS["flat"]
+    fparams = fx.init(flat, jax.random.PRNGKey(0))
+    twice = dataclasses.replace(flat, loss_weights=tuple((k, 2.0) for k in layout.ACTION_KEYS))
+    np.testing.assert_allclose(
+        float(fx.loss(twice, fparams, batch, key, train=False)[0]),
+        2 * float(fx.loss(flat, fparams, batch, key, train=False)[0]),
+        rtol=1e-5,
+    )
+    with pytest.raises(ValueError, match=r"ModelConfig.loss_weights entry \('base', 2.0\)"):
+        dataclasses.replace(SMALL, loss_weights=(("base", 2.0),))
 
 
 def test_concat_mlp_loss_uses_only_the_newest_step():

@@ -5,8 +5,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from brs_jax.pointcloud_ops import farthest_point_sample, normalize_pointcloud_np, preprocess_pointcloud
+from brs_jax import networks
+from brs_jax.pointcloud_ops import (
+    farthest_point_sample,
+    normalize_pointcloud_np,
+    preprocess_pointcloud,
+    repeat_index_np,
+    repeat_real_points,
+)
+from brs_jax.pointnet import pointnet_apply
 
 
 def _fps_reference(x, n):
@@ -73,3 +82,54 @@ def test_random_method_is_key_deterministic(rng):
     b = preprocess_pointcloud(xyz, rgb, None, key=jax.random.key(0), **kw)[0]
     c = preprocess_pointcloud(xyz, rgb, None, key=jax.random.key(1), **kw)[0]
     assert np.array_equal(np.asarray(a), np.asarray(b)) and not np.array_equal(np.asarray(a), np.asarray(c))
+
+
+def test_repeated_pads_make_the_max_pool_see_only_the_real_points(rng):
+    """pads="repeat": the same real points and valid mask as the zero pads, every pad slot a copy of a real
+    point, so the PointNet's max-pooled feature equals its feature of the real points alone."""
+    lo, hi = np.zeros(3, np.float32), np.ones(3, np.float32)
+    # A far, compact object (as a box seen from afar) and points outside the crop box.
+    xyz = np.concatenate([rng.uniform(0.85, 1.0, (30, 3)), rng.uniform(1.1, 1.5, (10, 3))]).astype(np.float32)
+    rgb = rng.integers(0, 256, (40, 3), dtype=np.uint8)
+    kw = dict(xyz_min=lo, xyz_max=hi, num_points=64)
+    zero = preprocess_pointcloud(jnp.asarray(xyz), jnp.asarray(rgb), None, **kw)
+    rep = preprocess_pointcloud(jnp.asarray(xyz), jnp.asarray(rgb), None, pads="repeat", **kw)
+    v = np.asarray(zero[2])
+    count = int(v.sum())
+    assert 0 < count < 64 and np.array_equal(np.asarray(rep[2]), v)
+    real = np.concatenate([np.asarray(zero[0])[v], np.asarray(zero[1])[v]], -1)
+    slots = np.concatenate([np.asarray(rep[0]), np.asarray(rep[1])], -1)
+    np.testing.assert_array_equal(slots[:count], real)  # real points first, in their order, then cycled
+    np.testing.assert_array_equal(slots[count : 2 * count], real[: min(count, 64 - count)])
+    params = networks.init(networks.ModelConfig(pointnet_hidden_dim=16, embed_dim=8, n_head=2, unet_down_dims=(8,)),
+                           jax.random.key(0))["pointnet"]  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(pointnet_apply(params, jnp.asarray(slots))), np.asarray(pointnet_apply(params, jnp.asarray(real))),
+        rtol=1e-6, atol=1e-6,
+    )  # fmt: skip
+    # With zero pads the pads win channels of the max-pool, and the feature differs.
+    zero_slots = np.concatenate([np.asarray(zero[0]), np.asarray(zero[1])], -1)
+    assert not np.allclose(
+        pointnet_apply(params, jnp.asarray(zero_slots)), pointnet_apply(params, jnp.asarray(real))
+    )
+    # A frame without real points stays zero pads (the vision check's zeroed cloud); bad modes are refused.
+    empty = preprocess_pointcloud(
+        jnp.asarray(xyz), jnp.asarray(rgb), jnp.zeros(40, bool), pads="repeat", **kw
+    )
+    assert (
+        not np.asarray(empty[0]).any() and not np.asarray(empty[1]).any() and not np.asarray(empty[2]).any()
+    )
+    with pytest.raises(ValueError, match="unknown pad mode 'edge'"):
+        preprocess_pointcloud(jnp.asarray(xyz), jnp.asarray(rgb), None, pads="edge", **kw)  # type: ignore[arg-type]
+
+
+def test_repeat_index_of_real_first_clouds_matches_the_jax_fill(rng):
+    """The loader's host index (real points first, as in the cache) and repeat_real_points agree."""
+    counts = np.array([0, 1, 5, 12, 12])
+    valid = np.arange(12)[None] < counts[:, None]
+    x = np.where(valid[..., None], rng.normal(size=(5, 12, 3)), 0.0).astype(np.float32)
+    idx = repeat_index_np(counts, 12)
+    want = np.take_along_axis(x, idx[..., None], axis=1)
+    got, _, _ = repeat_real_points(jnp.asarray(x), jnp.asarray(x), jnp.asarray(valid))
+    np.testing.assert_array_equal(np.asarray(got), want)
+    assert idx[1].tolist() == [0] * 12 and idx[2].tolist() == [0, 1, 2, 3, 4] * 2 + [0, 1]

@@ -77,6 +77,7 @@ def reference_window(bundle: Bundle, window: list[dict]) -> dict:
             xyz_min=ns.pcd_xyz_min,
             xyz_max=ns.pcd_xyz_max,
             num_points=cfg.num_points,
+            pads=cfg.pcd_pads,
         )
         xyzs.append(xyz_n)
         rgbs.append(rgb_n)
@@ -178,6 +179,19 @@ def test_variable_cloud_sizes_match_direct_preprocessing(bundle, rng, points):
     np.testing.assert_allclose(
         policy.step(o, key=key).normalized, reference_chunk(bundle, [o, o], key), atol=2e-5
     )
+
+
+def test_repeated_pads_reach_the_model(bundle, rng):
+    """A bundle with pcd_pads="repeat" (the same weights) fills a short cloud's pads with its real points at
+    inference, as preprocess_pointcloud does for training: its chunk equals the reference path's and differs
+    from the zero-padded bundle's."""
+    rep = Bundle(params=bundle.params, model_config=dataclasses.replace(TINY, pcd_pads="repeat"),
+                 norm_stats=bundle.norm_stats)  # fmt: skip
+    o = raw_obs(rng, 40, mask=True)
+    key = jax.random.PRNGKey(5)
+    got = Policy(rep, max_points=64).step(o, key=key).normalized
+    np.testing.assert_allclose(got, reference_chunk(rep, [o, o], key), atol=2e-5)
+    assert not np.allclose(got, Policy(bundle, max_points=64).step(o, key=key).normalized, atol=1e-4)
 
 
 def test_random_downsampling_is_keyed(bundle, rng):

@@ -54,6 +54,18 @@ def test_noise_moves_the_robot_but_the_labels_stay_the_experts(clean, noisy, run
         runner.run(SEEDS, max_steps=1, action_noise=-0.1)
 
 
+def test_noise_goes_only_to_the_named_parts(clean, runner):
+    """noise_parts=("left_arm",): the left arm is pushed off its clean path, the right arm barely moves."""
+    left = runner.run(SEEDS, max_steps=3, action_noise=0.2, noise_parts=("left_arm",))[0]
+    moved = {
+        k: np.abs(left.obs[f"qpos/{k}"][1] - clean.obs[f"qpos/{k}"][1]).max()
+        for k in ("left_arm", "right_arm")
+    }
+    assert moved["left_arm"] > 1e-3 and moved["right_arm"] < 0.1 * moved["left_arm"], moved
+    with pytest.raises(ValueError, match="--noise-parts: unknown action key 'base'"):
+        runner.run(SEEDS, max_steps=1, action_noise=0.2, noise_parts=("base",))
+
+
 def test_collected_file_records_the_noise(env, runner, tmp_path):
     path = tmp_path / "recovery.h5"
     res = collect.collect(
@@ -62,6 +74,7 @@ def test_collected_file_records_the_noise(env, runner, tmp_path):
     assert res.episodes == 2
     with h5py.File(path, "r") as f:
         assert f.attrs["brs_jax_action_noise"] == pytest.approx(0.2)
+        assert f.attrs["brs_jax_noise_parts"] == ",".join(collect.NOISE_PARTS)
 
 
 def test_collection_stops_once_the_attempts_left_cannot_succeed(env, monkeypatch, tmp_path):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from brs_jax import config as config_lib
-from brs_jax import diffusion, layout, sim
+from brs_jax import diffusion, layout, networks, sim
 from brs_jax.data import DataConfig, TrainLoader
 from brs_jax.data.synthetic import SYNTHETIC_TASK, write_synthetic_training_file
 from brs_jax.experiment import ExperimentConfig, TrainConfig, load_experiment
@@ -80,6 +80,9 @@ def test_the_data_windows_are_the_models(images):
     bad = config_lib.replace_path(_experiment(TINY["act"], images, 1), "data.action_horizon", 50)
     with pytest.raises(config_lib.ConfigError, match=r"data\.action_horizon=50, but the act model reads 12"):
         model_windows(bad)
+    # The point-cloud model's pad mode is the data's too.
+    wb = model_windows(ExperimentConfig(model=networks.ModelConfig(pcd_pads="repeat")))
+    assert wb.data.pcd_pads == "repeat"
 
 
 # ACT only: resuming is the trainer's, the same for every family (WB-VIMA's: test_train_run.py), and RGB-DP's

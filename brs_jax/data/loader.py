@@ -53,6 +53,9 @@ class DataConfig:
     pcd_dtype: Literal["float16", "float32"] = "float16"  # dtype of obs.xyz / obs.rgb in batches
     progress: bool = True  # progress bar while building the cache
     cameras: tuple[str, ...] = ()  # cameras (layout.CAMERAS) whose images the batches carry; () = none
+    # Pad slots of short clouds: "zero" or "repeat" real points (pointcloud_ops); set from the model's
+    # ModelConfig.pcd_pads by train.model_windows.
+    pcd_pads: Literal["zero", "repeat"] = "zero"
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -98,6 +101,12 @@ class TrainLoader:
             raise ValueError(f"process_index {process_index} outside [0, {process_count})")
         if cfg.obs_window < 1 or cfg.action_horizon < 1 or cfg.num_points < 1:
             raise ValueError(f"obs_window, action_horizon and num_points must be >= 1, got {cfg}")
+        if cfg.pcd_pads != "zero":
+            # Lazy, as in cache.py: the loader imports no jax for the reference's pads.
+            from brs_jax.pointcloud_ops import PAD_MODES
+
+            if cfg.pcd_pads not in PAD_MODES:
+                raise ValueError(f"DataConfig.pcd_pads={cfg.pcd_pads!r}: expected one of {PAD_MODES}")
         self.cfg, self.split = cfg, split
         self._threads: set[tuple[threading.Thread, threading.Event]] = set()
         self._closed = False
@@ -232,13 +241,20 @@ class TrainLoader:
     def _gather_points(self, obs_idx: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
         pc, n = self.pointclouds, self.cfg.num_points
         frames = obs_idx.reshape(-1)
-        if pc.width == n:
+        counts = pc.counts[frames]
+        repeat = self.cfg.pcd_pads == "repeat"
+        if pc.width == n and not repeat:
             xyz, rgb = pc.data[0][frames], pc.data[1][frames]
         else:
-            # Frames with more real points than N: a random N-subset of them (reference a.3), drawn per global
-            # batch row so that it does not depend on how the batch is sharded.
-            rows = np.broadcast_to(np.arange(n), (len(frames), n)).copy()
-            counts = pc.counts[frames]
+            # The cache holds each frame's real points first. Short frames: their pads, or copies of their
+            # real points (pcd_pads="repeat"). Frames with more real points than N: a random N-subset of
+            # them (reference a.3), drawn per global batch row so that it does not depend on the sharding.
+            if repeat:
+                from brs_jax.pointcloud_ops import repeat_index_np
+
+                rows = repeat_index_np(counts, n)
+            else:
+                rows = np.broadcast_to(np.arange(n), (len(frames), n)).copy()
             t_o = obs_idx.shape[1]
             for j in np.flatnonzero(counts > n):
                 global_row = self.process_index * self.local_batch_size + j // t_o

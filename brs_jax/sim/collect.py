@@ -33,6 +33,9 @@ from brs_jax.mjx_env import State
 from brs_jax.sim import controllers, registry
 from brs_jax.sim.env_base import R1Env
 
+# Action keys DART noise goes to by default: everything but the grippers (their strokes are binary commands).
+NOISE_PARTS: tuple[str, ...] = tuple(k for k in layout.ACTION_KEYS if not k.endswith("_gripper"))
+
 
 @dataclasses.dataclass
 class Rollouts:
@@ -105,14 +108,15 @@ class ExpertRunner:
         on_step: Callable[[int], None] | None = None,
         keep_states: bool = False,
         action_noise: float = 0.0,
+        noise_parts: Sequence[str] = NOISE_PARTS,
     ) -> tuple[Rollouts, list[State]]:
         """Expert episodes from ``seeds`` (one environment each), until all are done or ``max_steps``.
         With ``keep_states`` also returns the host copy of every state (for videos).
 
         ``action_noise`` σ > 0 collects recovery data (DART, Laskey et al. 2017): the robot executes the
-        expert's normalised action plus N(0, σ²) on every dimension but the grippers (clipped to [-1, 1]),
-        while the recorded command is the expert's own, clean one; the expert sees where the noise took the
-        robot and corrects from there."""
+        expert's normalised action plus N(0, σ²) on the dimensions of ``noise_parts`` (action keys; default
+        all but the grippers), clipped to [-1, 1], while the recorded command is the expert's own, clean
+        one; the expert sees where the noise took the robot and corrects from there."""
         if action_noise < 0:
             raise ValueError(f"action_noise must be >= 0, got {action_noise}")
         env = self.env
@@ -122,9 +126,13 @@ class ExpertRunner:
         expert_states = self.init(states)
         key = jax.random.key(int(seeds[0]) ^ 0x5EED)
         noise_key = jax.random.key(int(seeds[0]) ^ 0xDA27)
-        noisy = np.ones(layout.ACTION_DIM, np.float32)
-        for part in ("left_gripper", "right_gripper"):
-            noisy[layout.ACTION_SLICES[part]] = 0.0
+        noisy = np.zeros(layout.ACTION_DIM, np.float32)
+        for part in noise_parts:
+            if part not in layout.ACTION_SLICES:
+                raise ValueError(
+                    f"--noise-parts: unknown action key {part!r}; use names of {layout.ACTION_KEYS}"
+                )
+            noisy[layout.ACTION_SLICES[part]] = 1.0
         recs, kept = [], []
         done = np.zeros(len(seeds), bool)
         for i in range(max_steps):
@@ -254,9 +262,11 @@ def write_demos(
     demo_attrs: Sequence[dict[str, Any]],
     success_rate: float,
     action_noise: float = 0.0,
+    noise_parts: Sequence[str] = NOISE_PARTS,
 ) -> None:
     """A BRS training file with the task's ``TaskSpec`` (``brs_jax_task_spec``), the sim config and the
-    collection's action noise (``brs_jax_action_noise``, 0 = the expert's own actions executed)."""
+    collection's action noise (``brs_jax_action_noise``, 0 = the expert's own actions executed; on the
+    action keys ``brs_jax_noise_parts``)."""
     from brs_jax.data import keys, task_spec_to_json, write_training_file
 
     file_attrs = {
@@ -265,6 +275,7 @@ def write_demos(
         "brs_jax_sim_config": config.to_json(env.config),
         "brs_jax_sim_success_rate": float(success_rate),
         "brs_jax_action_noise": float(action_noise),
+        "brs_jax_noise_parts": ",".join(noise_parts) if action_noise > 0 else "",
     }
     write_training_file(path, list(episodes), file_attrs=file_attrs, demo_attrs=list(demo_attrs))
 
@@ -281,6 +292,7 @@ def collect(
     progress: bool = True,
     runner: ExpertRunner | None = None,
     action_noise: float = 0.0,
+    noise_parts: Sequence[str] = NOISE_PARTS,
 ) -> CollectResult:
     """Run the expert until ``num_episodes`` episodes are kept, then write them to ``out`` (atomic);
     ``action_noise`` > 0 executes noisy actions and records the expert's (:meth:`ExpertRunner.run`)."""
@@ -299,7 +311,7 @@ def collect(
     while len(kept) < num_episodes and len(kept) + max_attempts - attempted >= num_episodes:
         seeds = np.arange(next_seed, next_seed + batch_size)
         next_seed += batch_size
-        ro, _ = runner.run(seeds, on_step=bar.add_steps, action_noise=action_noise)
+        ro, _ = runner.run(seeds, on_step=bar.add_steps, action_noise=action_noise, noise_parts=noise_parts)
         episodes, attrs, ok = select_episodes(ro, keep_failures, num_episodes - len(kept))
         kept += episodes
         demo_attrs += attrs
@@ -314,7 +326,7 @@ def collect(
             f"--max-attempts {max_attempts} cannot make up the rest; pass --keep-failures to keep failed ones"
             + (f", or lower --action-noise ({action_noise})" if action_noise > 0 else "")
         )
-    write_demos(env, out, kept, demo_attrs, successes / max(attempted, 1), action_noise)
+    write_demos(env, out, kept, demo_attrs, successes / max(attempted, 1), action_noise, noise_parts)
     steps = sum(len(next(iter(ep.values()))) for ep in kept)
     return CollectResult(os.fspath(out), len(kept), attempted, successes, steps, time.perf_counter() - t0)
 
@@ -392,6 +404,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="recovery data: execute the expert's normalised action + N(0, sigma^2) (grippers excepted) and "
         "record the expert's clean action (DART); default 0",
     )  # fmt: skip
+    p.add_argument(
+        "--noise-parts", default=",".join(NOISE_PARTS),
+        help="comma-separated action keys the --action-noise goes to (default: all but the grippers), e.g. "
+        "mobile_base for drift of the base alone",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "overrides", nargs="*", metavar="path=value",
@@ -411,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res = collect(
         env, args.episodes, args.out, batch_size=args.batch_size, seed=args.seed,
         keep_failures=args.keep_failures, max_attempts=args.max_attempts, progress=not args.no_progress,
-        action_noise=args.action_noise,
+        action_noise=args.action_noise, noise_parts=tuple(k for k in args.noise_parts.split(",") if k),
     )  # fmt: skip
     print(
         f"wrote {res.path}: {res.episodes} episodes, {res.steps} steps; expert success {res.successes}/"
