@@ -7,7 +7,7 @@ command is not ~0 (the approach's turn). Then the same from the top-k principal 
 UNets' FiLM is linear in the conditioning vector, so a command that lives only in its quietest directions
 reaches the heads' gradients faintly, however well a regression recovers it.
 
-Prints one JSON line. docs/visuomotor.md "Runs 6–7" reads it.
+Prints one JSON line. docs/visuomotor.md "Runs 6–9" reads it.
 
     python benchmarks/probe_conditioning.py --bundle runs/lift_box/bundle --data runs/lift_box/data/lift_box.h5
 """

@@ -34,7 +34,7 @@ from brs_jax.pointnet import pointnet_apply
 
 
 def load_clouds(
-    path: str, episodes: int, steps: Sequence[int] | None, targets: str = "base"
+    path: str, episodes: int, steps: Sequence[int] | None, targets: str = "base", pads: str = "zero"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normalised clouds (n, N, 3) xyz in [-1, 1] and rgb in [0, 1] (pads zero) at ``steps`` of the first
     ``episodes`` demos (``None``: every third step of each), and the targets: ``base`` the base commands
@@ -52,6 +52,9 @@ def load_clouds(
                 g["obs/point_cloud/fused/xyz"][t], g["obs/point_cloud/fused/rgb"][t],
                 g["obs/point_cloud/fused/padding_mask"][t], spec.pcd_xyz_min, spec.pcd_xyz_max,
             )  # fmt: skip
+            if pads == "repeat":  # ModelConfig.pcd_pads="repeat": pad slots copy the frame's real points
+                mask = jnp.asarray(g["obs/point_cloud/fused/padding_mask"][t], bool)
+                xyz, rgb, _ = (np.asarray(a) for a in pointcloud_ops.repeat_real_points(xyz, rgb, mask))
             xs.append(xyz)
             cs.append(rgb)
             keys = layout.ACTION_KEYS if targets == "all" else ("mobile_base",)
@@ -133,6 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="base: the base command on steps --steps-of-episode; all: every action dimension on every third "
         "step (what the policy's PointNet must serve)",
     )  # fmt: skip
+    p.add_argument("--pads", choices=pointcloud_ops.PAD_MODES, default="zero", help="ModelConfig.pcd_pads")
     args = p.parse_args(argv)
     attrs = read_attrs(args.data)
     if "brs_jax_sim_task" not in attrs:
@@ -141,10 +145,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     start, stop, stride = (int(v) for v in args.steps_of_episode.split(":"))
     t0 = time.perf_counter()
     steps = range(start, stop, stride) if args.targets == "base" else None
-    xyz, rgb, y = load_clouds(args.data, args.episodes, steps, args.targets)
+    xyz, rgb, y = load_clouds(args.data, args.episodes, steps, args.targets, args.pads)
     curve = probe(xyz, rgb, y, width=args.width, depth=args.depth, steps=args.train_steps)
     print(json.dumps({
-        "data": args.data, "task": attrs["brs_jax_sim_task"], "targets": args.targets, "rows": len(y), "width": args.width,
+        "data": args.data, "task": attrs["brs_jax_sim_task"], "targets": args.targets, "pads": args.pads, "rows": len(y), "width": args.width,
         "depth": args.depth, "held_out_r2": curve, "seconds": round(time.perf_counter() - t0, 1),
         "load_avg_1min": os.getloadavg()[0],
     }))  # fmt: skip
