@@ -138,27 +138,21 @@ def test_point_clouds_normalised_zero_padded_and_subsampled(dataset):
         assert loader.pointclouds.width == 16
         b = loader.batch(2)
         assert b["obs"]["xyz"].shape == (6, 2, n, 3) and b["obs"]["xyz"].dtype == np.float16
-        obs_steps, _, _ = loader_steps(loader, 2)
-        for row in range(6):
-            for k in range(2):
-                g = int(obs_steps[row, k])
-                e = int(np.searchsorted(loader.episode_offsets, g, side="right") - 1)
-                raw = read_episode(refs[e])
-                t = g - loader.episode_offsets[e]
-                m = raw[keys.PCD_MASK][t]
-                real_xyz = 2 * (raw[keys.PCD_XYZ][t][m] - lo) / (hi - lo) - 1
-                real_rgb = raw[keys.PCD_RGB][t][m] / 255.0
-                xyz = b["obs"]["xyz"][row, k].astype(np.float64)
-                rgb = b["obs"]["rgb"][row, k].astype(np.float64)
-                count = int(m.sum())
-                if count <= n:  # real points in recorded order, then zeros (the reference's padding)
-                    np.testing.assert_allclose(xyz[:count], real_xyz, atol=1e-3)
-                    np.testing.assert_allclose(rgb[:count], real_rgb, atol=1e-3)
-                    assert not xyz[count:].any() and not rgb[count:].any()
-                else:  # a random n-subset of the real points, without repeats
-                    d = np.abs(xyz[:, None, :] - real_xyz[None].astype(np.float16).astype(np.float64)).max(-1)
-                    match = d.argmin(1)
-                    assert d.min(1).max() < 1e-6 and len(set(match.tolist())) == n
+        for row, k, raw, t in batch_frames(loader, 2, refs):
+            m = raw[keys.PCD_MASK][t]
+            real_xyz = 2 * (raw[keys.PCD_XYZ][t][m] - lo) / (hi - lo) - 1
+            real_rgb = raw[keys.PCD_RGB][t][m] / 255.0
+            xyz = b["obs"]["xyz"][row, k].astype(np.float64)
+            rgb = b["obs"]["rgb"][row, k].astype(np.float64)
+            count = int(m.sum())
+            if count <= n:  # real points in recorded order, then zeros (the reference's padding)
+                np.testing.assert_allclose(xyz[:count], real_xyz, atol=1e-3)
+                np.testing.assert_allclose(rgb[:count], real_rgb, atol=1e-3)
+                assert not xyz[count:].any() and not rgb[count:].any()
+            else:  # a random n-subset of the real points, without repeats
+                d = np.abs(xyz[:, None, :] - real_xyz[None].astype(np.float16).astype(np.float64)).max(-1)
+                match = d.argmin(1)
+                assert d.min(1).max() < 1e-6 and len(set(match.tolist())) == n
         loader.close()
     # The subsets differ between steps but not between calls.
     loader = TrainLoader(_cfg(dataset, num_points=12, val_fraction=0.0), 6)
@@ -177,25 +171,29 @@ def test_repeated_pads_match_the_policys_preprocessing(dataset):
     spec = layout.REFERENCE_TASKS[synthetic.SYNTHETIC_TASK]
     with TrainLoader(_cfg(dataset, val_fraction=0.0, pcd_pads="repeat"), 6) as loader:
         b = loader.batch(3)
-        obs_steps, _, _ = loader_steps(loader, 3)
         short = 0
-        for row in range(6):
-            for k in range(2):
-                g = int(obs_steps[row, k])
-                e = int(np.searchsorted(loader.episode_offsets, g, side="right") - 1)
-                raw = read_episode(refs[e])
-                t = g - loader.episode_offsets[e]
-                xyz_n, rgb_n, valid = preprocess_pointcloud(
+        for row, k, raw, t in batch_frames(loader, 3, refs):
+            xyz_n, rgb_n, valid = preprocess_pointcloud(
                     jnp.asarray(raw[keys.PCD_XYZ][t]), jnp.asarray(raw[keys.PCD_RGB][t]),
                     jnp.asarray(raw[keys.PCD_MASK][t]), xyz_min=spec.pcd_xyz_min, xyz_max=spec.pcd_xyz_max,
                     num_points=16, pads="repeat",
                 )  # fmt: skip
-                short += int(not np.asarray(valid).all())
-                np.testing.assert_allclose(b["obs"]["xyz"][row, k].astype(np.float64), xyz_n, atol=1e-3)
-                np.testing.assert_allclose(b["obs"]["rgb"][row, k].astype(np.float64), rgb_n, atol=1e-3)
+            short += int(not np.asarray(valid).all())
+            np.testing.assert_allclose(b["obs"]["xyz"][row, k].astype(np.float64), xyz_n, atol=1e-3)
+            np.testing.assert_allclose(b["obs"]["rgb"][row, k].astype(np.float64), rgb_n, atol=1e-3)
         assert short > 0  # the case under test occurred
     with pytest.raises(ValueError, match=r"DataConfig.pcd_pads='edge'"):
         TrainLoader(_cfg(dataset, pcd_pads="edge"), 6)
+
+
+def batch_frames(loader, step, refs):
+    """(row, obs step k, the raw episode, its step t) of every observation frame of batch ``step``."""
+    obs_steps, _, _ = loader_steps(loader, step)
+    for row in range(obs_steps.shape[0]):
+        for k in range(obs_steps.shape[1]):
+            g = int(obs_steps[row, k])
+            e = int(np.searchsorted(loader.episode_offsets, g, side="right") - 1)
+            yield row, k, read_episode(refs[e]), g - loader.episode_offsets[e]
 
 
 def loader_steps(loader, step):
