@@ -5,7 +5,9 @@ newest step) and the conditioning vector the UNet heads read (the GPT's readout,
 output). Fitted on 3/4 of the episodes, scored on the rest; ``early``: only windows whose first lateral
 command is not ~0 (the approach's turn). Then the same from the top-k principal components of each: the
 UNets' FiLM is linear in the conditioning vector, so a command that lives only in its quietest directions
-reaches the heads' gradients faintly, however well a regression recovers it.
+reaches the heads' gradients faintly, however well a regression recovers it. Last, how often the policy's
+own sampled first vy / wz (one DDIM chunk per window) has the demonstration's sign on early windows with
+|command| > 0.05 (normalised): 0.5 is chance.
 
 Prints one JSON line. docs/visuomotor.md "Runs 6–9" reads it.
 
@@ -24,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from brs_jax import networks
+from brs_jax import diffusion, networks
 from brs_jax.checkpoint import load_bundle
 from brs_jax.data import DataConfig, TrainLoader
 
@@ -32,8 +34,8 @@ EARLY = 0.1  # |vy| + |wz| (normalised) of the first action above which a window
 
 
 def features(bundle_path: str, paths: Sequence[str], batches: int) -> dict[str, np.ndarray]:
-    """Tokens (n, F·E), conditioning (n, E), targets (n, 3) and the episode of each of ``batches`` × 64
-    training windows, with the bundle's own windows and pads."""
+    """Tokens (n, F·E), conditioning (n, E), targets (n, 3), the sampler's first base command (n, 3) and the
+    episode of each of ``batches`` × 64 training windows, with the bundle's own windows and pads."""
     b = load_bundle(bundle_path)
     cfg = b.model_config
     if not isinstance(cfg, networks.ModelConfig) or cfg.obs_modality != "pointcloud":
@@ -42,7 +44,7 @@ def features(bundle_path: str, paths: Sequence[str], batches: int) -> dict[str, 
                       action_horizon=cfg.action_horizon, pcd_pads=cfg.pcd_pads, progress=False)  # fmt: skip
     tok = jax.jit(lambda p, o: networks.tokenize(cfg, p, o))
     cond = jax.jit(lambda p, t: networks.condition(cfg, p, t))
-    out: dict[str, list[np.ndarray]] = {"tokens": [], "cond": [], "y": [], "episode": []}
+    out: dict[str, list[np.ndarray]] = {"tokens": [], "cond": [], "y": [], "sampled": [], "episode": []}
     with TrainLoader(data, 64) as loader:
         for s in range(batches):
             batch = loader.batch(s)
@@ -51,6 +53,10 @@ def features(bundle_path: str, paths: Sequence[str], batches: int) -> dict[str, 
             out["tokens"].append(np.asarray(t[:, -1]).reshape(len(t), -1))
             out["cond"].append(np.asarray(cond(b.params, t)[:, -1]))
             out["y"].append(batch["actions"][:, -1, 0, 0:3].astype(np.float32))
+            sampled = diffusion.sample(
+                cfg, b.params, obs, jax.random.key(s)
+            )  # (64, T_a, 21), the policy's own
+            out["sampled"].append(np.asarray(sampled)[:, 0, 0:3])
             out["episode"].append(loader.window_episode[loader.window_ids(s)])
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -99,8 +105,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows[f"{subset}/{place}"] = {k: round(float(v), 3) for k, v in zip(("vx", "vy", "wz"), r2)}
     pcs = {place: by_components(f[place], f["y"], early & ~held, early & held, (4, 8, 16, 32, 64), args.ridge)
            for place in ("tokens", "cond")}  # fmt: skip
+    y, got = f["y"][early], f["sampled"][early]
+    signs = {k: round(float(np.mean(np.sign(got[big, i]) == np.sign(y[big, i]))), 3)
+             for i, k in ((1, "vy"), (2, "wz")) for big in [np.abs(y[:, i]) > 0.05]}  # fmt: skip
     print(json.dumps({"bundle": args.bundle, "windows": len(early), "early_share": round(float(early.mean()), 3),
-                      "r2": rows, "early_by_top_k_components": pcs, "load_avg_1min": os.getloadavg()[0]}))  # fmt: skip
+                      "r2": rows, "early_by_top_k_components": pcs, "early_sampled_sign_agreement": signs,
+                      "load_avg_1min": os.getloadavg()[0]}))  # fmt: skip
     return 0
 
 
