@@ -9,7 +9,7 @@ reaches the heads' gradients faintly, however well a regression recovers it. Las
 own sampled first vy / wz (one DDIM chunk per window) has the demonstration's sign on early windows with
 |command| > 0.05 (normalised): 0.5 is chance.
 
-Prints one JSON line. docs/visuomotor.md "Runs 6–9" reads it.
+Prints one JSON line. docs/visuomotor.md "Runs 6–10" reads it.
 
     python benchmarks/probe_conditioning.py --bundle runs/lift_box/bundle --data runs/lift_box/data/lift_box.h5
 """
