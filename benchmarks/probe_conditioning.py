@@ -53,10 +53,10 @@ def features(bundle_path: str, paths: Sequence[str], batches: int) -> dict[str, 
             out["tokens"].append(np.asarray(t[:, -1]).reshape(len(t), -1))
             out["cond"].append(np.asarray(cond(b.params, t)[:, -1]))
             out["y"].append(batch["actions"][:, -1, 0, 0:3].astype(np.float32))
-            sampled = diffusion.sample(
-                cfg, b.params, obs, jax.random.key(s)
-            )  # (64, T_a, 21), the policy's own
-            out["sampled"].append(np.asarray(sampled)[:, 0, 0:3])
+            # The policy's own chunk (64, T_a, 21); its first base command.
+            out["sampled"].append(
+                np.asarray(diffusion.sample(cfg, b.params, obs, jax.random.key(s)))[:, 0, 0:3]
+            )
             out["episode"].append(loader.window_episode[loader.window_ids(s)])
     return {k: np.concatenate(v) for k, v in out.items()}
 

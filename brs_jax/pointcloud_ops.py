@@ -106,10 +106,8 @@ def random_sample(key: jax.Array, mask: jax.Array, num_samples: int) -> tuple[ja
 
 def repeat_index_np(counts: np.ndarray, num_points: int) -> np.ndarray:
     """(..., num_points) slot → source index for clouds whose ``counts`` real points come first: slot ``i``
-    takes real point ``i mod count`` (``i`` itself where a frame has no real point, so it stays a zero pad)."""
-    slots = np.arange(num_points)
-    c = np.asarray(counts)[..., None]
-    return np.where(c > 0, slots % np.maximum(c, 1), slots)
+    takes real point ``i mod count`` (slot 0, a zero pad, where a frame has no real point)."""
+    return np.arange(num_points) % np.maximum(np.asarray(counts), 1)[..., None]
 
 
 def repeat_real_points(
@@ -121,7 +119,7 @@ def repeat_real_points(
     order = jnp.argsort(~valid, axis=-1, stable=True)  # real points first, in their order
     count = jnp.sum(valid, axis=-1, keepdims=True)
     slots = jax.lax.broadcasted_iota(jnp.int32, valid.shape, valid.ndim - 1)
-    src = jnp.take_along_axis(order, jnp.where(count > 0, slots % jnp.maximum(count, 1), slots), axis=-1)
+    src = jnp.take_along_axis(order, slots % jnp.maximum(count, 1), axis=-1)  # no real point: slot 0, a pad
     xyz_f = jnp.take_along_axis(xyz_n, src[..., None], axis=-2)
     rgb_f = jnp.take_along_axis(rgb_n, src[..., None], axis=-2)
     return xyz_f, rgb_f, valid

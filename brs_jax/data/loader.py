@@ -241,7 +241,6 @@ class TrainLoader:
     def _gather_points(self, obs_idx: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
         pc, n = self.pointclouds, self.cfg.num_points
         frames = obs_idx.reshape(-1)
-        counts = pc.counts[frames]
         repeat = self.cfg.pcd_pads == "repeat"
         if pc.width == n and not repeat:
             xyz, rgb = pc.data[0][frames], pc.data[1][frames]
@@ -249,6 +248,7 @@ class TrainLoader:
             # The cache holds each frame's real points first. Short frames: their pads, or copies of their
             # real points (pcd_pads="repeat"). Frames with more real points than N: a random N-subset of
             # them (reference a.3), drawn per global batch row so that it does not depend on the sharding.
+            counts = pc.counts[frames]
             if repeat:
                 from brs_jax.pointcloud_ops import repeat_index_np
 
